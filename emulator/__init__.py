@@ -1,0 +1,1 @@
+"""Emulation models with no I/O: AmigoBot firmware and Wi-Fi link."""

@@ -1,0 +1,1 @@
+"""The robot agent: firmware emulation wired to Zenoh."""

@@ -1,0 +1,477 @@
+"""MCAP shell: a crash-tolerant log writer and a reader that accepts truncated files.
+
+Writing
+-------
+:class:`McapRecorder` wraps ``mcap.writer.Writer`` in a context manager (which the mcap package
+lacks): ``__enter__`` starts the file, writes a ``fleet`` metadata record and attaches the
+configuration text; ``__exit__`` always finishes the file (summary, indexes, footer), also when
+the block raises.
+
+A process killed with SIGKILL cannot finish its file, so the recorder bounds what such a kill
+loses: chunks are small (64 KiB before compression by default) and also cut every
+``flush_interval_s`` of wall time, and every byte the writer emits goes straight to the
+operating system (no user-space buffer), so the file on disk always ends at most one chunk
+behind. :func:`read_messages` reads such a file up to its last complete chunk.
+
+Threading: one thread writes. Calls are serialised by a lock, so an occasional write from another
+thread is safe, but the recorder is built for one loop that owns it.
+
+Times are seconds (float) in the API and nanoseconds in the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zstandard
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+
+import fleet
+from fleet.errors import RuntimeFault
+
+#: MCAP profile of every fleet log.
+PROFILE = "fleet"
+#: Name of the metadata record the recorder writes at start.
+METADATA_NAME = "fleet"
+#: Attachment name and media type of the configuration text.
+CONFIG_ATTACHMENT = "config.yaml"
+CONFIG_MEDIA_TYPE = "application/yaml"
+
+ENCODING_MSGPACK = "msgpack"
+ENCODING_JSON = "json"
+SCHEMA_ENCODING_JSONSCHEMA = "jsonschema"
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+
+
+def _ns(t_s: float) -> int:
+    """Seconds to integer nanoseconds (MCAP stores unsigned 64-bit times)."""
+    ns = round(t_s * 1e9)
+    if ns < 0:
+        raise ValueError(f"MCAP times must be >= 0 s (got {t_s!r})")
+    return ns
+
+
+def _json_default(obj: Any) -> Any:
+    """JSON fallback for numpy scalars/arrays, tuples inside dataclasses and the like."""
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if hasattr(obj, "item"):
+        return obj.item()
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj)
+    return str(obj)
+
+
+def encode_json(obj: Any) -> bytes:
+    """Compact JSON bytes, as :meth:`McapRecorder.write_json` writes them."""
+    return json.dumps(obj, separators=(",", ":"), default=_json_default).encode()
+
+
+class _DirectFile:
+    """A write-only file whose ``write`` goes straight to the OS (``os.write``).
+
+    ``mcap.writer.Writer`` wraps raw files in a ``BufferedWriter``; this class is deliberately
+    not an ``io.RawIOBase`` so it is used as is, and what the writer has emitted survives a
+    SIGKILL. The writer emits whole chunks, so this costs a few system calls per chunk.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._pos = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+        self._pos += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        pass
+
+    def fsync(self) -> None:
+        os.fsync(self._fd)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    @property
+    def closed(self) -> bool:
+        return self._fd < 0
+
+
+class McapRecorder:
+    """Write one run to an MCAP file.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file; parent directories are created.
+    profile : str
+        MCAP profile written in the header.
+    metadata : mapping, optional
+        Extra entries of the ``fleet`` metadata record (e.g. ``config_name``, ``mode``, ``law``);
+        values are stored as strings (non-strings as JSON). ``software_version`` (``fleet.__version__``)
+        and ``start_time`` (ISO 8601, UTC) / ``start_time_unix_s`` are added unless given.
+    config_text : str, optional
+        The configuration file text, attached as ``config.yaml`` (``application/yaml``).
+    chunk_size : int
+        Uncompressed bytes after which a chunk is written [B].
+    flush_interval_s : float or None
+        Wall time after which an open chunk is written even if small [s]; None disables.
+    compression : {"zstd", "lz4", "none"}
+
+    Examples
+    --------
+    >>> with McapRecorder("run.mcap", metadata={"config_name": "lab"}, config_text=text) as rec:
+    ...     rec.channel("fleet/lab/robot/1/state", "fleet.State", STATE_SCHEMA)
+    ...     rec.write("fleet/lab/robot/1/state", payload, log_time_s=t, publish_time_s=stamp)
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        profile: str = PROFILE,
+        metadata: Mapping[str, Any] | None = None,
+        config_text: str | None = None,
+        *,
+        chunk_size: int = 64 * 1024,
+        flush_interval_s: float | None = 1.0,
+        compression: str = "zstd",
+    ) -> None:
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression must be one of {sorted(_COMPRESSION)} (got {compression!r})")
+        self.path = Path(path)
+        self.profile = profile
+        self.metadata = dict(metadata or {})
+        self.config_text = config_text
+        self.chunk_size = int(chunk_size)
+        self.flush_interval_s = flush_interval_s
+        self.compression = compression
+        self.counts: Counter[str] = Counter()
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[tuple[str, str], int] = {}
+        self._lock = threading.Lock()
+        self._file: _DirectFile | None = None
+        self._writer: Writer | None = None
+        self._last_flush = 0.0
+        self._finished = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> McapRecorder:
+        self.open()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Create the file, write the header, the metadata record and the config attachment.
+
+        Raises
+        ------
+        RuntimeFault
+            The file cannot be created (exit 3 for the commands).
+        """
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = _DirectFile(self.path)
+        except OSError as exc:
+            raise RuntimeFault(f"cannot write log {self.path}: {exc.strerror or exc}") from None
+        self._writer = Writer(self._file, chunk_size=self.chunk_size,
+                              compression=_COMPRESSION[self.compression])
+        self._writer.start(self.profile, library=f"fleet-lab/{fleet.__version__} {LIBRARY_IDENTIFIER}")
+        now = time.time()
+        meta = {
+            "software_version": fleet.__version__,
+            "start_time": datetime.fromtimestamp(now, timezone.utc).isoformat(),
+            "start_time_unix_s": repr(now),
+        }
+        meta.update(self.metadata)
+        self._writer.add_metadata(METADATA_NAME, {str(k): v if isinstance(v, str) else
+                                                  json.dumps(v, default=_json_default)
+                                                  for k, v in meta.items()})
+        if self.config_text is not None:
+            ns = _ns(now)
+            self._writer.add_attachment(create_time=ns, log_time=ns, name=CONFIG_ATTACHMENT,
+                                        media_type=CONFIG_MEDIA_TYPE, data=self.config_text.encode())
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Finish the file (summary, indexes, footer) and close it; idempotent."""
+        with self._lock:
+            if self._finished or self._file is None:
+                return
+            self._finished = True
+            try:
+                self._writer.finish()
+                self._file.fsync()
+            finally:
+                self._file.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._finished
+
+    def _require_open(self) -> Writer:
+        if self._writer is None or self._finished:
+            raise RuntimeError(f"McapRecorder({self.path}) is not open")
+        return self._writer
+
+    # ------------------------------------------------------------------ records
+
+    def channel(
+        self,
+        topic: str,
+        schema_name: str,
+        json_schema: Mapping[str, Any] | None,
+        message_encoding: str = ENCODING_MSGPACK,
+    ) -> int:
+        """Register ``topic`` once and return its channel id (later calls return the cached id).
+
+        ``json_schema`` is stored as a ``jsonschema`` schema named ``schema_name``; None registers
+        the channel without a schema.
+        """
+        cid = self._channels.get(topic)
+        if cid is not None:
+            return cid
+        with self._lock:
+            writer = self._require_open()
+            schema_id = 0
+            if json_schema is not None:
+                data = json.dumps(json_schema, sort_keys=True).encode()
+                key = (schema_name, data.decode())
+                schema_id = self._schemas.get(key, 0)
+                if not schema_id:
+                    schema_id = writer.register_schema(schema_name, SCHEMA_ENCODING_JSONSCHEMA, data)
+                    self._schemas[key] = schema_id
+            cid = writer.register_channel(topic, message_encoding, schema_id)
+            self._channels[topic] = cid
+            return cid
+
+    def write(self, topic: str, payload: bytes, log_time_s: float, publish_time_s: float | None = None) -> None:
+        """Append one message to a registered topic.
+
+        Parameters
+        ----------
+        topic : str
+            A topic registered with :meth:`channel`.
+        payload : bytes
+            The encoded message (as sent on the wire for Zenoh channels).
+        log_time_s : float
+            When the message was received/recorded [s].
+        publish_time_s : float, optional
+            When it was sent (the sender's stamp) [s]; defaults to ``log_time_s``.
+        """
+        cid = self._channels.get(topic)
+        if cid is None:
+            raise KeyError(f"topic {topic!r} is not registered; call channel() first")
+        log_ns = _ns(log_time_s)
+        pub_ns = log_ns if publish_time_s is None else _ns(publish_time_s)
+        with self._lock:
+            writer = self._require_open()
+            writer.add_message(cid, log_time=log_ns, data=payload, publish_time=pub_ns,
+                               sequence=self.counts[topic])
+            self.counts[topic] += 1
+            if self.flush_interval_s is not None:
+                now = time.monotonic()
+                if now - self._last_flush >= self.flush_interval_s:
+                    writer.flush()
+                    self._last_flush = now
+
+    def write_json(self, topic: str, obj: Any, t: float, schema_name: str = "",
+                   json_schema: Mapping[str, Any] | None = None) -> None:
+        """Append ``obj`` as JSON at time ``t`` [s] (diagnostics, events); registers the topic."""
+        if topic not in self._channels:
+            self.channel(topic, schema_name or topic, json_schema, message_encoding=ENCODING_JSON)
+        self.write(topic, encode_json(obj), t, t)
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
+                       t: float | None = None) -> None:
+        """Attach a file (figures, summaries) at time ``t`` [s] (default: now)."""
+        ns = _ns(time.time() if t is None else t)
+        with self._lock:
+            self._require_open().add_attachment(create_time=ns, log_time=ns, name=name,
+                                                media_type=media_type, data=data)
+
+    def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
+        """Add a metadata record (e.g. the run summary at the end); values stored as strings."""
+        with self._lock:
+            self._require_open().add_metadata(name, {str(k): v if isinstance(v, str) else
+                                                     json.dumps(v, default=_json_default)
+                                                     for k, v in data.items()})
+
+    def flush(self) -> None:
+        """Write the open chunk now (a crash after this loses nothing written before it)."""
+        with self._lock:
+            self._require_open().flush()
+            self._last_flush = time.monotonic()
+
+
+# ---------------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True, slots=True)
+class LoggedMessage:
+    """One message read back.
+
+    Attributes
+    ----------
+    topic : str
+    log_time_s, publish_time_s : float
+        [s], from the file's nanoseconds.
+    data : bytes
+    encoding : str
+        The channel's message encoding (``msgpack``, ``json``, ...).
+    sequence : int
+    """
+
+    topic: str
+    log_time_s: float
+    publish_time_s: float
+    data: bytes
+    encoding: str
+    sequence: int = 0
+
+    def decode(self) -> Any:
+        """The payload as Python objects (msgpack or json); raises ValueError otherwise."""
+        if self.encoding == ENCODING_MSGPACK:
+            return msgpack.unpackb(self.data, raw=False, strict_map_key=False)
+        if self.encoding == ENCODING_JSON:
+            return json.loads(self.data)
+        raise ValueError(f"cannot decode message encoding {self.encoding!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class LoggedChannel:
+    """A channel and its schema (``schema_name`` empty and ``schema`` None when schemaless)."""
+
+    topic: str
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    schema: Any
+
+
+@dataclass
+class LogContents:
+    """What :func:`read_messages` found in a file.
+
+    ``truncated`` is True when the file does not end with a footer (a killed writer, a partial
+    copy); ``error`` then says where reading stopped. Everything before that point is returned.
+    """
+
+    path: Path
+    profile: str = ""
+    library: str = ""
+    channels: dict[str, LoggedChannel] = field(default_factory=dict)
+    messages: list[LoggedMessage] = field(default_factory=list)
+    attachments: dict[str, tuple[str, bytes]] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    truncated: bool = False
+    error: str | None = None
+
+    @property
+    def counts(self) -> Counter[str]:
+        """Messages per topic."""
+        return Counter(m.topic for m in self.messages)
+
+    def topic(self, topic: str) -> list[LoggedMessage]:
+        """Messages of one topic, in file order."""
+        return [m for m in self.messages if m.topic == topic]
+
+    @property
+    def config_text(self) -> str | None:
+        """The attached configuration text, if any."""
+        item = self.attachments.get(CONFIG_ATTACHMENT)
+        return item[1].decode() if item else None
+
+
+# Errors that mean "the file ends here" when reading a truncated or damaged file.
+_TRUNCATION_ERRORS = (McapError, EOFError, struct.error, ValueError, KeyError,
+                      zstandard.ZstdError, RuntimeError, UnicodeDecodeError)
+
+
+def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = None) -> LogContents:
+    """Read every record of an MCAP file sequentially, tolerating a truncated end.
+
+    Uses the stream reader (no index, no summary), so a file whose writer was killed is read up
+    to its last complete chunk and reported with ``truncated=True``.
+
+    Parameters
+    ----------
+    path : path
+    topics : iterable of str, optional
+        Keep only these topics' messages (channels, attachments and metadata are always read).
+
+    Raises
+    ------
+    OSError
+        The file cannot be opened.
+    """
+    wanted = None if topics is None else set(topics)
+    out = LogContents(path=Path(path))
+    schemas: dict[int, Schema] = {}
+    by_id: dict[int, LoggedChannel] = {}
+    footer_seen = False
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, record_size_limit=1 << 31).records:
+                if isinstance(record, Message):
+                    ch = by_id.get(record.channel_id)
+                    if ch is None:
+                        raise McapError(f"message on unknown channel id {record.channel_id}")
+                    if wanted is None or ch.topic in wanted:
+                        out.messages.append(LoggedMessage(
+                            ch.topic, record.log_time * 1e-9, record.publish_time * 1e-9,
+                            bytes(record.data), ch.message_encoding, record.sequence))
+                elif isinstance(record, Channel):
+                    sc = schemas.get(record.schema_id)
+                    schema: Any = None
+                    if sc is not None:
+                        schema = (json.loads(sc.data) if sc.encoding == SCHEMA_ENCODING_JSONSCHEMA
+                                  else bytes(sc.data))
+                    ch = LoggedChannel(record.topic, record.message_encoding,
+                                       sc.name if sc else "", sc.encoding if sc else "", schema)
+                    by_id[record.id] = ch
+                    out.channels.setdefault(record.topic, ch)
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Attachment):
+                    out.attachments[record.name] = (record.media_type, bytes(record.data))
+                elif isinstance(record, Metadata):
+                    out.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Header):
+                    out.profile, out.library = record.profile, record.library
+                elif isinstance(record, Footer):
+                    footer_seen = True
+        except _TRUNCATION_ERRORS as exc:
+            kind = type(exc)
+            name = kind.__name__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__name__}"
+            out.error = f"reading stopped at a damaged or incomplete record ({name}: {exc})"
+    out.truncated = not footer_seen
+    if out.truncated and out.error is None:
+        out.error = "no footer"
+    return out

@@ -1,0 +1,431 @@
+"""The wire protocol (CONTRACTS.md section 3): key expressions, messages, msgpack codecs.
+
+Every payload is a msgpack map. Decoders accept extra fields (ignored, so the protocol can
+grow) and raise :class:`fleet.errors.WireError` for anything else that is wrong: not msgpack,
+not a map, a missing field, a wrong type (a bool is not an int; an int is accepted for a
+float), a non-finite number, an absurd velocity (``|v|`` or ``|w|`` > :data:`MAX_SPEED`), a
+negative sequence number. A decoder raises nothing but ``WireError``.
+
+Key expressions (``{fleet}`` = ``fleet_id``, ``{id}`` = robot id)
+
+========================================  =====================  ===============================
+``fleet/{fleet}/robot/{id}/cmd``          controller -> agent    :class:`Command`
+``fleet/{fleet}/robot/{id}/state``        agent -> controller    :class:`State` (through uplink)
+``fleet/{fleet}/robot/{id}/alive``        agent                  liveliness token
+``fleet/{fleet}/estop``                   anyone -> all agents   any payload
+``fleet/{fleet}/robot/{id}/link``         agent -> recorder      link/firmware event batch
+``fleet/{fleet}/robot/{id}/truth``        agent -> recorder      :class:`Truth` (never delayed)
+========================================  =====================  ===============================
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+from fleet.errors import ConfigError, WireError
+
+__all__ = [
+    "MESSAGE_ENCODING", "SCHEMA_ENCODING", "MAX_SPEED", "PREFIX",
+    "CMD", "STATE", "ALIVE", "ESTOP", "LINK", "TRUTH",
+    "cmd_key", "state_key", "alive_key", "estop_key", "link_key", "truth_key", "robot_key",
+    "validate_fleet_id",
+    "Command", "State", "Truth",
+    "encode_command", "decode_command", "encode_state", "decode_state",
+    "encode_truth", "decode_truth", "encode_link_batch", "decode_link_batch",
+    "CMD_SCHEMA", "STATE_SCHEMA", "TRUTH_SCHEMA", "LINK_EVENT_SCHEMA", "LINK_BATCH_SCHEMA",
+    "SCHEMAS",
+]
+
+#: MCAP message encoding of every payload here.
+MESSAGE_ENCODING = "msgpack"
+#: MCAP schema encoding of the schemas below.
+SCHEMA_ENCODING = "jsonschema"
+#: Largest accepted velocity magnitude [m/s or rad/s]; larger is a corrupt message.
+MAX_SPEED = 1e6
+
+PREFIX = "fleet"
+CMD = "cmd"
+STATE = "state"
+ALIVE = "alive"
+ESTOP = "estop"
+LINK = "link"
+TRUTH = "truth"
+
+_FORBIDDEN = set("/*$?#")
+
+
+# ------------------------------------------------------------------ key expressions
+
+
+def robot_key(fleet: str, robot_id: int | str, leaf: str) -> str:
+    """``fleet/{fleet}/robot/{robot_id}/{leaf}``; ``robot_id`` may be ``"*"`` to subscribe."""
+    return f"{PREFIX}/{fleet}/robot/{robot_id}/{leaf}"
+
+
+def cmd_key(fleet: str, robot_id: int | str) -> str:
+    """Velocity commands to robot ``robot_id``."""
+    return f"{PREFIX}/{fleet}/robot/{robot_id}/{CMD}"
+
+
+def state_key(fleet: str, robot_id: int | str) -> str:
+    """State reports of robot ``robot_id`` (after the uplink model)."""
+    return f"{PREFIX}/{fleet}/robot/{robot_id}/{STATE}"
+
+
+def alive_key(fleet: str, robot_id: int | str) -> str:
+    """Liveliness token of robot ``robot_id``'s agent."""
+    return f"{PREFIX}/{fleet}/robot/{robot_id}/{ALIVE}"
+
+
+def link_key(fleet: str, robot_id: int | str) -> str:
+    """Batches of robot ``robot_id``'s link and firmware events (for the log)."""
+    return f"{PREFIX}/{fleet}/robot/{robot_id}/{LINK}"
+
+
+def truth_key(fleet: str, robot_id: int | str) -> str:
+    """Ground-truth pose of robot ``robot_id``; never passes the link model."""
+    return f"{PREFIX}/{fleet}/robot/{robot_id}/{TRUTH}"
+
+
+def estop_key(fleet: str) -> str:
+    """Emergency stop of every agent of the fleet (any payload)."""
+    return f"{PREFIX}/{fleet}/{ESTOP}"
+
+
+def validate_fleet_id(fleet: Any, path: str = "fleet_id") -> str:
+    """Return ``fleet`` if it can be one chunk of a Zenoh key expression, else ConfigError."""
+    if not isinstance(fleet, str) or not fleet:
+        raise ConfigError(path, "must be a non-empty string", fleet)
+    bad = sorted(_FORBIDDEN.intersection(fleet))
+    if bad or fleet != fleet.strip():
+        raise ConfigError(path, "must not contain spaces at the ends or any of / * $ ? #", fleet)
+    return fleet
+
+
+# ------------------------------------------------------------------ messages
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """A velocity command, controller -> agent.
+
+    Attributes
+    ----------
+    seq : int
+        Per-robot sequence number, +1 per command, >= 0.
+    stamp : float
+        Send time on the sender's clock [s].
+    v : float
+        Requested translational velocity [m/s].
+    w : float
+        Requested rotational velocity [rad/s], counter-clockwise positive.
+    """
+
+    seq: int
+    stamp: float
+    v: float
+    w: float
+
+
+@dataclass(frozen=True, slots=True)
+class State:
+    """A firmware state report, agent -> controller.
+
+    Attributes
+    ----------
+    seq : int
+        Per-robot report number, +1 per report, >= 0.
+    stamp : float
+        Report time on the agent's clock [s].
+    x, y : float
+        Odometric position, world frame [m].
+    theta : float
+        Odometric heading, world frame [rad], in (-pi, pi].
+    v, w : float
+        Velocities actually executed [m/s, rad/s].
+    cmd_seq : int
+        Sequence number of the command being executed, -1 if none.
+    stopped : bool
+        The watchdog or the e-stop holds the robot.
+    """
+
+    seq: int
+    stamp: float
+    x: float
+    y: float
+    theta: float
+    v: float
+    w: float
+    cmd_seq: int
+    stopped: bool
+
+
+@dataclass(frozen=True, slots=True)
+class Truth:
+    """Ground truth at a report time (for the log only; never through the link).
+
+    Attributes
+    ----------
+    stamp : float
+        Report time [s].
+    x, y, theta : float
+        True pose, world frame [m, m, rad in (-pi, pi]].
+    v, w : float
+        Executed velocities [m/s, rad/s].
+    """
+
+    stamp: float
+    x: float
+    y: float
+    theta: float
+    v: float
+    w: float
+
+
+# ------------------------------------------------------------------ codecs
+
+_packb = msgpack.packb
+_unpackb = msgpack.unpackb
+_isfinite = math.isfinite
+
+
+def _map(payload: Any, what: str) -> dict:
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise WireError(f"{what}: payload must be bytes, got {type(payload).__name__}")
+    try:
+        obj = _unpackb(payload, raw=False)
+    except Exception as exc:  # msgpack raises several types; all mean "not msgpack"
+        raise WireError(f"{what}: not msgpack ({type(exc).__name__}: {exc})") from None
+    if type(obj) is not dict:
+        raise WireError(f"{what}: not a msgpack map (got {type(obj).__name__})")
+    return obj
+
+
+def _get(obj: dict, key: str, what: str) -> Any:
+    try:
+        return obj[key]
+    except KeyError:
+        raise WireError(f"{what}: missing field {key!r}") from None
+
+
+def _int(obj: dict, key: str, what: str, minimum: int) -> int:
+    value = _get(obj, key, what)
+    if type(value) is not int:
+        raise WireError(f"{what}.{key}: must be an int, got {type(value).__name__}")
+    if value < minimum:
+        raise WireError(f"{what}.{key}: must be >= {minimum}, got {value}")
+    return value
+
+
+def _float(obj: dict, key: str, what: str, bound: float = math.inf) -> float:
+    value = _get(obj, key, what)
+    kind = type(value)
+    if kind is not float:
+        if kind is not int:
+            raise WireError(f"{what}.{key}: must be a number, got {kind.__name__}")
+        value = float(value) if abs(value) < 1e300 else math.inf
+    if not _isfinite(value):
+        raise WireError(f"{what}.{key}: must be finite, got {value!r}")
+    if abs(value) > bound:
+        raise WireError(f"{what}.{key}: magnitude {value!r} exceeds {bound:g}")
+    return value
+
+
+def _bool(obj: dict, key: str, what: str) -> bool:
+    value = _get(obj, key, what)
+    if type(value) is not bool:
+        raise WireError(f"{what}.{key}: must be a bool, got {type(value).__name__}")
+    return value
+
+
+def encode_command(cmd: Command) -> bytes:
+    """msgpack map ``{seq, stamp, v, w}``."""
+    return _packb({"seq": int(cmd.seq), "stamp": float(cmd.stamp), "v": float(cmd.v),
+                   "w": float(cmd.w)})
+
+
+def decode_command(payload: bytes) -> Command:
+    """Parse a command payload; raises :class:`WireError` if it is not a valid command."""
+    obj = _map(payload, "cmd")
+    return Command(
+        _int(obj, "seq", "cmd", 0),
+        _float(obj, "stamp", "cmd"),
+        _float(obj, "v", "cmd", MAX_SPEED),
+        _float(obj, "w", "cmd", MAX_SPEED),
+    )
+
+
+def encode_state(state: State) -> bytes:
+    """msgpack map ``{seq, stamp, x, y, theta, v, w, cmd_seq, stopped}``."""
+    return _packb({
+        "seq": int(state.seq), "stamp": float(state.stamp), "x": float(state.x),
+        "y": float(state.y), "theta": float(state.theta), "v": float(state.v),
+        "w": float(state.w), "cmd_seq": int(state.cmd_seq), "stopped": bool(state.stopped),
+    })
+
+
+def decode_state(payload: bytes) -> State:
+    """Parse a state payload; raises :class:`WireError` if it is not a valid state."""
+    obj = _map(payload, "state")
+    return State(
+        _int(obj, "seq", "state", 0),
+        _float(obj, "stamp", "state"),
+        _float(obj, "x", "state"),
+        _float(obj, "y", "state"),
+        _float(obj, "theta", "state"),
+        _float(obj, "v", "state", MAX_SPEED),
+        _float(obj, "w", "state", MAX_SPEED),
+        _int(obj, "cmd_seq", "state", -1),
+        _bool(obj, "stopped", "state"),
+    )
+
+
+def encode_truth(truth: Truth) -> bytes:
+    """msgpack map ``{stamp, x, y, theta, v, w}``."""
+    return _packb({"stamp": float(truth.stamp), "x": float(truth.x), "y": float(truth.y),
+                   "theta": float(truth.theta), "v": float(truth.v), "w": float(truth.w)})
+
+
+def decode_truth(payload: bytes) -> Truth:
+    """Parse a truth payload; raises :class:`WireError` if invalid."""
+    obj = _map(payload, "truth")
+    return Truth(
+        _float(obj, "stamp", "truth"),
+        _float(obj, "x", "truth"),
+        _float(obj, "y", "truth"),
+        _float(obj, "theta", "truth"),
+        _float(obj, "v", "truth", MAX_SPEED),
+        _float(obj, "w", "truth", MAX_SPEED),
+    )
+
+
+def encode_link_batch(robot_id: int, stamp: float, events: list[dict[str, Any]]) -> bytes:
+    """msgpack map ``{robot, stamp, events}``; each event a map (see :data:`LINK_EVENT_SCHEMA`)."""
+    return _packb({"robot": int(robot_id), "stamp": float(stamp), "events": events})
+
+
+def decode_link_batch(payload: bytes) -> dict[str, Any]:
+    """Parse a link batch; checks the envelope and each event's ``t``, ``event`` and ``seq``.
+
+    Returns
+    -------
+    dict
+        ``{"robot": int, "stamp": float, "events": [dict, ...]}``.
+    """
+    obj = _map(payload, "link")
+    robot = _int(obj, "robot", "link", 0)
+    stamp = _float(obj, "stamp", "link")
+    events = _get(obj, "events", "link")
+    if type(events) is not list:
+        raise WireError(f"link.events: must be a list, got {type(events).__name__}")
+    for k, ev in enumerate(events):
+        where = f"link.events[{k}]"
+        if type(ev) is not dict:
+            raise WireError(f"{where}: must be a map, got {type(ev).__name__}")
+        _float(ev, "t", where)
+        if type(_get(ev, "event", where)) is not str:
+            raise WireError(f"{where}.event: must be a string")
+        _int(ev, "seq", where, -1)
+        if "delay" in ev:
+            _float(ev, "delay", where)
+    return {"robot": robot, "stamp": stamp, "events": events}
+
+
+# ------------------------------------------------------------------ JSON Schemas (MCAP channels)
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+
+CMD_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "fleet.Command",
+    "description": "Velocity command, controller -> agent (msgpack map).",
+    "type": "object",
+    "properties": {
+        "seq": {"type": "integer", "minimum": 0, "description": "per-robot sequence, +1 per command"},
+        "stamp": {"type": "number", "description": "send time, sender clock [s]"},
+        "v": {"type": "number", "description": "translational velocity [m/s]"},
+        "w": {"type": "number", "description": "rotational velocity [rad/s]"},
+    },
+    "required": ["seq", "stamp", "v", "w"],
+}
+
+STATE_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "fleet.State",
+    "description": "Firmware state report, agent -> controller (msgpack map).",
+    "type": "object",
+    "properties": {
+        "seq": {"type": "integer", "minimum": 0, "description": "per-robot report number"},
+        "stamp": {"type": "number", "description": "report time, agent clock [s]"},
+        "x": {"type": "number", "description": "odometric x, world frame [m]"},
+        "y": {"type": "number", "description": "odometric y, world frame [m]"},
+        "theta": {"type": "number", "description": "odometric heading [rad], (-pi, pi]"},
+        "v": {"type": "number", "description": "executed translational velocity [m/s]"},
+        "w": {"type": "number", "description": "executed rotational velocity [rad/s]"},
+        "cmd_seq": {"type": "integer", "minimum": -1, "description": "command executed, -1 none"},
+        "stopped": {"type": "boolean", "description": "watchdog or e-stop holds the robot"},
+    },
+    "required": ["seq", "stamp", "x", "y", "theta", "v", "w", "cmd_seq", "stopped"],
+}
+
+TRUTH_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "fleet.Truth",
+    "description": "Ground truth at a report time (never passes the link model).",
+    "type": "object",
+    "properties": {
+        "stamp": {"type": "number", "description": "report time [s]"},
+        "x": {"type": "number", "description": "true x, world frame [m]"},
+        "y": {"type": "number", "description": "true y, world frame [m]"},
+        "theta": {"type": "number", "description": "true heading [rad], (-pi, pi]"},
+        "v": {"type": "number", "description": "executed translational velocity [m/s]"},
+        "w": {"type": "number", "description": "executed rotational velocity [rad/s]"},
+    },
+    "required": ["stamp", "x", "y", "theta", "v", "w"],
+}
+
+#: Event names in link batches (see robot_agent.core for when each is emitted).
+LINK_EVENTS = (
+    "rejected", "dropped", "delayed", "delivered", "executed", "stale", "duplicate",
+    "estopped", "watchdog", "estop", "state_dropped", "state_delayed",
+)
+
+LINK_EVENT_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "fleet.LinkEvent",
+    "description": "One link or firmware event of an agent.",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "event time, agent clock [s]"},
+        "event": {"type": "string", "enum": list(LINK_EVENTS)},
+        "seq": {"type": "integer", "minimum": -1,
+                "description": "command seq (state seq for state_* events), -1 if unknown"},
+        "delay": {"type": "number", "minimum": 0, "description": "one-way delay drawn [s]"},
+        "reason": {"type": "string", "description": "why a payload was rejected"},
+    },
+    "required": ["t", "event", "seq"],
+}
+
+LINK_BATCH_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "fleet.LinkBatch",
+    "description": "The events of one agent since its previous batch, one batch per report cycle.",
+    "type": "object",
+    "properties": {
+        "robot": {"type": "integer", "minimum": 0},
+        "stamp": {"type": "number", "description": "report time the batch was cut [s]"},
+        "events": {"type": "array", "items": {k: v for k, v in LINK_EVENT_SCHEMA.items()
+                                               if k != "$schema"}},
+    },
+    "required": ["robot", "stamp", "events"],
+}
+
+#: Schema name -> JSON Schema, per message kind.
+SCHEMAS: dict[str, dict[str, Any]] = {
+    CMD: CMD_SCHEMA, STATE: STATE_SCHEMA, TRUTH: TRUTH_SCHEMA, LINK: LINK_BATCH_SCHEMA,
+}

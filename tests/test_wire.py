@@ -1,0 +1,215 @@
+"""Wire protocol: keys, round trips, every rejection, fuzzing, schemas."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import msgpack
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.testing import assert_allclose
+
+from fleet import wire
+from fleet.errors import ConfigError, WireError
+from fleet.wire import Command, State, Truth
+
+CMD = {"seq": 3, "stamp": 1.5, "v": 0.2, "w": -0.1}
+STATE = {"seq": 7, "stamp": 2.5, "x": 1.0, "y": -2.0, "theta": 3.0, "v": 0.1, "w": 0.2,
+         "cmd_seq": 3, "stopped": False}
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj)
+
+
+def test_keys_follow_the_contract():
+    assert wire.cmd_key("lab", 3) == "fleet/lab/robot/3/cmd"
+    assert wire.state_key("lab", 3) == "fleet/lab/robot/3/state"
+    assert wire.alive_key("lab", 3) == "fleet/lab/robot/3/alive"
+    assert wire.estop_key("lab") == "fleet/lab/estop"
+    assert wire.link_key("lab", 3) == "fleet/lab/robot/3/link"
+    assert wire.truth_key("lab", 3) == "fleet/lab/robot/3/truth"
+    assert wire.state_key("lab", "*") == "fleet/lab/robot/*/state"
+    assert wire.validate_fleet_id("lab-2") == "lab-2"
+    for bad in ("", "a/b", "a*", "x$", 3, " lab"):
+        with pytest.raises(ConfigError, match="^fleet_id"):
+            wire.validate_fleet_id(bad)
+
+
+def test_command_round_trip():
+    cmd = Command(12, 123.456, -0.75, 5.2)
+    assert wire.decode_command(wire.encode_command(cmd)) == cmd
+    assert msgpack.unpackb(wire.encode_command(cmd)) == {"seq": 12, "stamp": 123.456, "v": -0.75, "w": 5.2}
+
+
+def test_state_round_trip():
+    s = State(4, 0.4, 1.25, -0.5, -3.1, 0.3, -0.2, -1, True)
+    assert wire.decode_state(wire.encode_state(s)) == s
+    assert set(msgpack.unpackb(wire.encode_state(s))) == set(STATE)
+
+
+def test_truth_and_link_round_trip():
+    tr = Truth(0.1, 1.0, 2.0, 0.5, 0.3, 0.0)
+    assert wire.decode_truth(wire.encode_truth(tr)) == tr
+    events = [{"t": 0.1, "event": "delayed", "seq": 3, "delay": 0.02},
+              {"t": 0.12, "event": "rejected", "seq": -1, "reason": "not msgpack"}]
+    batch = wire.decode_link_batch(wire.encode_link_batch(2, 0.2, events))
+    assert batch == {"robot": 2, "stamp": 0.2, "events": events}
+
+
+def test_ints_accepted_for_floats_extra_fields_ignored():
+    cmd = wire.decode_command(pack({"seq": 0, "stamp": 2, "v": 1, "w": 0, "extra": [1, 2], "x": "y"}))
+    assert cmd == Command(0, 2.0, 1.0, 0.0) and type(cmd.v) is float and type(cmd.stamp) is float
+    assert wire.decode_state(pack({**STATE, "x": 1, "battery": 12.5})).x == 1.0
+
+
+def _variants(base):
+    out = []
+    for key in base:
+        out.append((f"missing {key}", {k: v for k, v in base.items() if k != key}))
+    return out
+
+
+CMD_BAD = _variants(CMD) + [
+    ("bool seq", {**CMD, "seq": True}),
+    ("float seq", {**CMD, "seq": 1.0}),
+    ("negative seq", {**CMD, "seq": -1}),
+    ("string v", {**CMD, "v": "0.1"}),
+    ("bool v", {**CMD, "v": False}),
+    ("none w", {**CMD, "w": None}),
+    ("nan v", {**CMD, "v": math.nan}),
+    ("inf w", {**CMD, "w": math.inf}),
+    ("-inf stamp", {**CMD, "stamp": -math.inf}),
+    ("huge v", {**CMD, "v": 1e7}),
+    ("huge w", {**CMD, "w": -2e6}),
+    ("huge int v", {**CMD, "v": 10**7}),
+    ("list", [3, 1.5, 0.2, -0.1]),
+    ("int", 5),
+    ("string", "cmd"),
+    ("nil", None),
+]
+
+STATE_BAD = _variants(STATE) + [
+    ("int stopped", {**STATE, "stopped": 0}),
+    ("cmd_seq -2", {**STATE, "cmd_seq": -2}),
+    ("bool cmd_seq", {**STATE, "cmd_seq": False}),
+    ("nan x", {**STATE, "x": math.nan}),
+    ("huge v", {**STATE, "v": 1e9}),
+    ("negative seq", {**STATE, "seq": -3}),
+]
+
+
+@pytest.mark.parametrize("name, obj", CMD_BAD, ids=[n for n, _ in CMD_BAD])
+def test_decode_command_rejects(name, obj):
+    with pytest.raises(WireError, match="^cmd"):
+        wire.decode_command(pack(obj))
+
+
+@pytest.mark.parametrize("name, obj", STATE_BAD, ids=[n for n, _ in STATE_BAD])
+def test_decode_state_rejects(name, obj):
+    with pytest.raises(WireError, match="^state"):
+        wire.decode_state(pack(obj))
+
+
+@pytest.mark.parametrize("payload", [
+    b"", b"\xc1", b"\x81", b"\xdd\xff\xff\xff\xff", pack(CMD) + b"\x00", b"\x91" * 2000 + b"\x00",
+    "not bytes", None, 42,
+])
+def test_not_msgpack_is_rejected(payload):
+    with pytest.raises(WireError):
+        wire.decode_command(payload)
+    with pytest.raises(WireError):
+        wire.decode_state(payload)
+
+
+def test_non_string_keys_and_bad_link_batches():
+    with pytest.raises(WireError):
+        wire.decode_command(msgpack.packb({1: 2, "seq": 0}))
+    for bad in ({"robot": 1, "stamp": 0.0, "events": {}},
+                {"robot": 1, "stamp": 0.0, "events": [1]},
+                {"robot": 1, "stamp": 0.0, "events": [{"t": 0.0, "event": 3, "seq": 1}]},
+                {"robot": 1, "stamp": 0.0, "events": [{"t": 0.0, "event": "x", "seq": 1, "delay": "a"}]},
+                {"robot": 1, "stamp": 0.0}):
+        with pytest.raises(WireError, match="^link"):
+            wire.decode_link_batch(pack(bad))
+
+
+def test_memoryview_and_bytearray_accepted():
+    b = wire.encode_command(Command(1, 0.0, 0.0, 0.0))
+    assert wire.decode_command(bytearray(b)) == wire.decode_command(memoryview(b))
+
+
+msgpack_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1)
+    | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=8) | st.binary(max_size=8),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=5),
+    max_leaves=12,
+)
+field_values = st.sampled_from([0, 1, -1, 2**64 - 1, 0.5, -1e7, math.nan, math.inf, True, None, "1", b"\x01"])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=64))
+def test_fuzz_random_bytes(data):
+    for decode in (wire.decode_command, wire.decode_state, wire.decode_truth, wire.decode_link_batch):
+        try:
+            decode(data)
+        except WireError:
+            pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(msgpack_values)
+def test_fuzz_random_msgpack(obj):
+    data = msgpack.packb(obj)
+    for decode in (wire.decode_command, wire.decode_state, wire.decode_truth, wire.decode_link_batch):
+        try:
+            decode(data)
+        except WireError:
+            pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(sorted(set(STATE) | set(CMD))), field_values, max_size=9),
+       st.booleans())
+def test_fuzz_near_valid_maps(over, as_state):
+    base = STATE if as_state else CMD
+    data = pack({**base, **over})
+    decode = wire.decode_state if as_state else wire.decode_command
+    try:
+        msg = decode(data)
+    except WireError:
+        return
+    # whatever is accepted is sane
+    assert msg.seq >= 0 and all(math.isfinite(getattr(msg, k)) for k in ("stamp", "v", "w"))
+    assert abs(msg.v) <= wire.MAX_SPEED and abs(msg.w) <= wire.MAX_SPEED
+
+
+def test_schemas_describe_the_messages():
+    assert set(wire.CMD_SCHEMA["required"]) == set(CMD)
+    assert set(wire.STATE_SCHEMA["required"]) == set(STATE)
+    assert set(wire.TRUTH_SCHEMA["required"]) == {"stamp", "x", "y", "theta", "v", "w"}
+    assert set(wire.LINK_EVENT_SCHEMA["required"]) == {"t", "event", "seq"}
+    assert wire.LINK_BATCH_SCHEMA["properties"]["events"]["items"]["title"] == "fleet.LinkEvent"
+    assert set(wire.SCHEMAS) == {"cmd", "state", "truth", "link"}
+    assert wire.MESSAGE_ENCODING == "msgpack" and wire.SCHEMA_ENCODING == "jsonschema"
+
+
+def test_codecs_are_fast():
+    cmd = Command(1, 0.5, 0.1, 0.2)
+    state = State(1, 0.5, 1.0, 2.0, 0.3, 0.1, 0.2, 1, False)
+    n = 20_000
+    t0 = time.perf_counter()
+    for _ in range(n):
+        wire.decode_command(wire.encode_command(cmd))
+        wire.decode_state(wire.encode_state(state))
+    per_pair = (time.perf_counter() - t0) / (2 * n)
+    assert per_pair < 50e-6  # a few microseconds on a laptop
+
+
+def test_units_survive_round_trip_exactly():
+    s = State(0, 1e9 + 0.123456789, 1e-300, -0.0, math.pi, 0.75, -5.2, 0, False)
+    out = wire.decode_state(wire.encode_state(s))
+    assert_allclose([out.stamp, out.x, out.theta], [s.stamp, s.x, s.theta], rtol=0, atol=0)

@@ -307,8 +307,8 @@ def initial_state(pose: Any, t: float) -> FirmwareState:
 
 
 def wrap_angle(a: float) -> float:
-    """Wrap an angle to (-pi, pi] [rad]."""
-    return -((math.pi - a) % _TWO_PI - math.pi)
+    """Wrap an angle to (-pi, pi] [rad] (0 stays +0.0)."""
+    return -((math.pi - a) % _TWO_PI - math.pi) + 0.0
 
 
 def _ramp(v: float, target: float, acc: float, dec: float) -> tuple[float, float, float]:

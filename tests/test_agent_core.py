@@ -1,0 +1,240 @@
+"""AgentCore: downlink -> firmware -> uplink with explicit time."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import msgpack
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from emulator.firmware import FirmwareParams
+from emulator.link import NetworkParams
+from emulator.seeding import ODOMETRY, make_rng
+from fleet import wire
+from robot_agent.core import COUNTERS, AgentCore
+
+AMIGO = FirmwareParams()
+T0 = 100.0
+
+
+def core(network=None, robot_id=1, firmware=AMIGO, pose=(0.5, -0.5, 0.25), start=T0, odom_rng=None):
+    net = NetworkParams.from_config(network)
+    down, up = net.link_models(robot_id)
+    return AgentCore("lab", robot_id, pose, firmware, down, up, start, odom_rng=odom_rng)
+
+
+def cmd(seq, t, v=0.3, w=0.1) -> bytes:
+    return wire.encode_command(wire.Command(seq, t, v, w))
+
+
+def split(messages):
+    out = {"state": [], "truth": [], "link": []}
+    for kind, payload in messages:
+        out[kind].append(payload)
+    return out
+
+
+def events(messages):
+    return [ev for p in split(messages)["link"] for ev in wire.decode_link_batch(p)["events"]]
+
+
+def drive(agent, commands, t_end, step=0.1):
+    """Send ``(t, payload)`` commands in order, calling advance every ``step`` and at each."""
+    out = []
+    i = 0
+    t = agent.now
+    while t <= t_end + 1e-12:
+        while i < len(commands) and commands[i][0] <= t:
+            out += agent.advance(commands[i][0])
+            agent.on_command(*commands[i])
+            out += agent.advance(commands[i][0])
+            i += 1
+        out += agent.advance(t)
+        t += step
+    return out + agent.advance(t_end)
+
+
+def test_perfect_link_executes_at_receive_time():
+    agent = core()
+    out = agent.advance(T0 + 0.5)
+    agent.on_command(T0 + 0.53, cmd(0, T0 + 0.5))
+    out += agent.advance(T0 + 0.53)
+    s = agent.firmware_state
+    assert s.cmd_seq == 0 and s.last_cmd_t == T0 + 0.53 and s.target_v == 0.3
+    out += agent.advance(T0 + 1.0)
+    evs = [(e["event"], e["t"]) for e in events(out) if e["event"] not in ("state_delayed",)]
+    assert evs == [("delayed", T0 + 0.53), ("delivered", T0 + 0.53), ("executed", T0 + 0.53)]
+    delayed = [e for e in events(out) if e["event"] == "delayed"]
+    assert delayed[0]["delay"] == 0.0
+    c = agent.counters
+    assert (c["received"], c["delivered"], c["executed"], c["dropped"], c["rejected"]) == (1, 1, 1, 0, 0)
+
+
+def test_downlink_delay_executes_late():
+    agent = core({"downlink": {"delay_ms": 300}})
+    ref = core()
+    commands = [(T0 + 0.05 + 0.1 * k, cmd(k, T0 + 0.1 * k, 0.3, 0.5)) for k in range(20)]
+    out = drive(agent, commands, T0 + 3.0, step=0.01)
+    shifted = [(t + 0.3, p) for t, p in commands]
+    drive(ref, shifted, T0 + 3.0, step=0.01)
+    executed = [e["t"] for e in events(out) if e["event"] == "executed"]
+    assert_allclose(executed, [t + 0.3 for t, _ in commands], rtol=0, atol=1e-12)
+    states = [wire.decode_state(p) for p in split(out)["state"]]
+    for s in states:  # before the first delivery nothing is executed
+        assert (s.cmd_seq == -1) == (s.stamp < T0 + 0.35 - 1e-9)
+    a, b = agent.firmware_state, ref.firmware_state
+    assert_allclose([a.x, a.y, a.theta, a.v], [b.x, b.y, b.theta, b.v], rtol=0, atol=1e-12)
+
+
+def test_loss_forty_percent_executes_about_sixty():
+    agent = core({"downlink": {"loss": 0.4}, "seed": 3})
+    n = 3000
+    for k in range(n):
+        t = T0 + 0.1 * k
+        agent.on_command(t, cmd(k, t))
+        agent.advance(t)
+    c = agent.counters
+    assert c["received"] == n and c["dropped"] + c["delivered"] == n
+    assert c["executed"] == c["delivered"]  # no reordering without jitter: nothing stale
+    assert abs(c["executed"] / n - 0.6) <= 3 * math.sqrt(0.6 * 0.4 / n)
+
+
+def test_reports_every_100_ms_with_increasing_seq():
+    agent = core()
+    out = drive(agent, [], T0 + 10.0, step=0.037)
+    states = [wire.decode_state(p) for p in split(out)["state"]]
+    assert [s.seq for s in states] == list(range(101))
+    assert_allclose([s.stamp for s in states], T0 + 0.1 * np.arange(101), rtol=0, atol=1e-9)
+    truths = [wire.decode_truth(p) for p in split(out)["truth"]]
+    assert [t.stamp for t in truths] == [s.stamp for s in states]
+    assert len(split(out)["link"]) == 101  # one batch per report cycle
+    assert agent.counters["reports_sent"] == 101 == agent.counters["reports_published"]
+    assert_allclose([states[0].x, states[0].y, states[0].theta], [0.5, -0.5, 0.25], rtol=0, atol=0)
+
+
+def test_uplink_delay_and_loss_apply_to_state_only():
+    agent = core({"uplink": {"delay_ms": 50, "loss": 0.3}, "seed": 2})
+    out = agent.advance(T0)
+    assert [k for k, _ in out] == ["truth", "link"]  # the state is still on its way
+    published = []
+    for k in range(1, 2001):
+        published += [(agent.now, p) for kind, p in agent.advance(T0 + 0.01 * k) if kind == "state"]
+    c = agent.counters
+    in_flight = c["reports_sent"] - c["reports_published"] - c["reports_dropped"]
+    assert c["reports_sent"] == 201 and in_flight in (0, 1)  # the T0 + 20 s report may be pending
+    assert abs(c["reports_dropped"] / 201 - 0.3) < 3 * math.sqrt(0.3 * 0.7 / 201)
+    for when, payload in published:
+        assert_allclose(when - wire.decode_state(payload).stamp, 0.05, rtol=0, atol=0.01 + 1e-9)
+
+
+def test_malformed_payloads_rejected_and_robot_does_not_move():
+    agent = core()
+    rng = np.random.default_rng(0)
+    bad = [rng.bytes(int(rng.integers(0, 40))) for _ in range(500)]
+    bad += [msgpack.packb({"seq": k, "stamp": 0.0, "v": math.nan, "w": 0.0}) for k in range(250)]
+    bad += [msgpack.packb({"seq": -k - 1, "stamp": 0.0, "v": 0.5, "w": 0.0}) for k in range(125)]
+    bad += [msgpack.packb([k, 0.0, 0.5, 0.1]) for k in range(125)]
+    assert len(bad) == 1000
+    out = []
+    for k, payload in enumerate(bad):
+        t = T0 + 0.005 * k
+        agent.on_command(t, payload)
+        out += agent.advance(t)
+    out += agent.advance(T0 + 10.0)
+    c = agent.counters
+    assert c["received"] == 1000 and c["rejected"] == 1000
+    assert c["delivered"] == c["executed"] == 0
+    s = agent.firmware_state
+    assert (s.x, s.y, s.theta, s.v, s.w, s.cmd_seq) == (0.5, -0.5, 0.25, 0.0, 0.0, -1)
+    rejected = [e for e in events(out) if e["event"] == "rejected"]
+    assert len(rejected) == 1000 and all(e["reason"].startswith("cmd") for e in rejected)
+    assert {wire.decode_state(p).cmd_seq for p in split(out)["state"]} == {-1}
+
+
+def test_watchdog_event_and_revival():
+    agent = core()
+    agent.on_command(T0, cmd(0, T0))
+    out = agent.advance(T0 + 2.05)
+    assert agent.next_event_time() == pytest.approx(T0 + 2.1, abs=1e-9)
+    wd = [e for e in events(out) if e["event"] == "watchdog"]
+    assert len(wd) == 1 and wd[0]["t"] == T0 + 2.0 and agent.counters["watchdog_stops"] == 1
+    assert wire.decode_state(split(out)["state"][-1]).stopped
+    agent.on_command(T0 + 3.0, cmd(1, T0 + 3.0))
+    out = agent.advance(T0 + 3.1)
+    assert not wire.decode_state(split(out)["state"][-1]).stopped
+
+
+def test_next_event_time():
+    agent = core({"downlink": {"delay_ms": 30}})
+    assert agent.next_event_time() == T0
+    agent.advance(T0)
+    assert agent.next_event_time() == pytest.approx(T0 + 0.1, abs=1e-12)
+    agent.on_command(T0 + 0.01, cmd(0, T0))
+    assert agent.next_event_time() == pytest.approx(T0 + 0.04, abs=1e-12)
+    agent.advance(T0 + 0.04)
+    assert agent.firmware_state.cmd_seq == 0
+    assert agent.next_event_time() == pytest.approx(T0 + 0.1, abs=1e-12)
+    quiet = core()
+    quiet.advance(T0 + 1.95)
+    assert quiet.next_event_time() == pytest.approx(T0 + 2.0, abs=1e-12)  # watchdog before report
+
+
+def test_estop_latches_without_the_link():
+    agent = core({"downlink": {"loss": 1.0}})  # nothing gets through the downlink...
+    ok = core()
+    ok.on_command(T0, cmd(0, T0, 0.5, 0.0))
+    ok.advance(T0 + 1.0)
+    ok.on_estop(T0 + 1.0)  # ...but the e-stop does, at once
+    s = ok.firmware_state
+    assert s.estopped and s.v == 0.0
+    pose = (s.x, s.y)
+    for k in range(1, 20):
+        ok.on_command(T0 + 1.0 + 0.1 * k, cmd(k, 0.0, 0.5, 0.0))
+    out = ok.advance(T0 + 5.0)
+    assert (ok.firmware_state.x, ok.firmware_state.y) == pose
+    assert ok.counters["estopped"] == 19 and ok.counters["executed"] == 1
+    assert all(wire.decode_state(p).stopped for p in split(out)["state"])
+    assert [e["event"] for e in events(out)].count("estopped") == 19
+    agent.on_estop(T0)
+    assert agent.firmware_state.estopped
+
+
+def _scenario(network, step):
+    agent = core(network, firmware=replace(AMIGO, odom_noise_v=0.01, odom_noise_w=0.01),
+                 odom_rng=make_rng(9, 1, ODOMETRY))
+    commands = [(T0 + 0.1 * k + 0.003, cmd(k, T0 + 0.1 * k, 0.4, math.sin(0.2 * k))) for k in range(100)]
+    return drive(agent, commands, T0 + 12.0, step=step), agent
+
+
+NOISY_NET = {"downlink": {"delay_ms": 50, "jitter_ms": 40, "loss": 0.1, "duplicate": 0.05},
+             "uplink": {"delay_ms": 20, "jitter_ms": 15, "loss": 0.1, "duplicate": 0.05}, "seed": 5}
+
+
+def test_deterministic_for_a_seed():
+    a, agent_a = _scenario(NOISY_NET, 0.05)
+    b, _ = _scenario(NOISY_NET, 0.05)
+    c, _ = _scenario({**NOISY_NET, "seed": 6}, 0.05)
+    assert a == b and a != c
+    ca = agent_a.counters
+    assert ca["stale"] > 0 and ca["duplicate"] > 0 and ca["dropped"] > 0  # jitter reorders
+    assert set(ca) == set(COUNTERS)
+
+
+def test_independent_of_how_often_advance_is_called():
+    coarse, ac = _scenario(NOISY_NET, 0.1)
+    fine, af = _scenario(NOISY_NET, 0.0071)
+    assert coarse == fine  # same messages, same order
+    assert ac.firmware_state == af.firmware_state
+
+
+def test_time_going_back_is_clamped_and_noise_needs_rng():
+    agent = core()
+    agent.advance(T0 + 1.0)
+    agent.on_command(T0 + 0.5, cmd(0, T0))  # arrived "before" the last advance: taken as now
+    agent.advance(T0 + 1.0)
+    assert agent.firmware_state.last_cmd_t == T0 + 1.0
+    with pytest.raises(ValueError, match="odom_rng"):
+        core(firmware=replace(AMIGO, odom_noise_v=0.01))

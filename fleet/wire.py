@@ -4,7 +4,7 @@ Every payload is a msgpack map. Decoders accept extra fields (ignored, so the pr
 grow) and raise :class:`fleet.errors.WireError` for anything else that is wrong: not msgpack,
 not a map, a missing field, a wrong type (a bool is not an int; an int is accepted for a
 float), a non-finite number, an absurd velocity (``|v|`` or ``|w|`` > :data:`MAX_SPEED`), a
-negative sequence number. A decoder raises nothing but ``WireError``.
+negative sequence number or one above :data:`MAX_SEQ`. A decoder raises nothing but ``WireError``.
 
 Key expressions (``{fleet}`` = ``fleet_id``, ``{id}`` = robot id)
 
@@ -29,14 +29,14 @@ import msgpack
 from fleet.errors import ConfigError, WireError
 
 __all__ = [
-    "MESSAGE_ENCODING", "SCHEMA_ENCODING", "MAX_SPEED", "PREFIX",
+    "MESSAGE_ENCODING", "SCHEMA_ENCODING", "MAX_SPEED", "MAX_SEQ", "PREFIX",
     "CMD", "STATE", "ALIVE", "ESTOP", "LINK", "TRUTH",
     "cmd_key", "state_key", "alive_key", "estop_key", "link_key", "truth_key", "robot_key",
     "validate_fleet_id",
     "Command", "State", "Truth",
     "encode_command", "decode_command", "encode_state", "decode_state",
     "encode_truth", "decode_truth", "encode_link_batch", "decode_link_batch",
-    "CMD_SCHEMA", "STATE_SCHEMA", "TRUTH_SCHEMA", "LINK_EVENT_SCHEMA", "LINK_BATCH_SCHEMA",
+    "CMD_SCHEMA", "STATE_SCHEMA", "TRUTH_SCHEMA", "LINK_EVENT_SCHEMA", "LINK_BATCH_SCHEMA", "LINK_EVENTS",
     "SCHEMAS",
 ]
 
@@ -46,6 +46,8 @@ MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 #: Largest accepted velocity magnitude [m/s or rad/s]; larger is a corrupt message.
 MAX_SPEED = 1e6
+#: Largest accepted integer (sequence numbers are signed 64-bit everywhere downstream).
+MAX_SEQ = 2**63 - 1
 
 PREFIX = "fleet"
 CMD = "cmd"
@@ -218,6 +220,8 @@ def _int(obj: dict, key: str, what: str, minimum: int) -> int:
         raise WireError(f"{what}.{key}: must be an int, got {type(value).__name__}")
     if value < minimum:
         raise WireError(f"{what}.{key}: must be >= {minimum}, got {value}")
+    if value > MAX_SEQ:
+        raise WireError(f"{what}.{key}: {value} does not fit a signed 64-bit int")
     return value
 
 

@@ -40,7 +40,9 @@ E-stop
 The e-stop does **not** pass through the link model: in the lab it is a separate safety
 function (a hardware run-stop / dedicated channel), and a safety stop must not be subject to
 emulated Wi-Fi loss. :meth:`AgentCore.on_estop` first processes every event due up to ``t``,
-then latches the firmware's e-stop at ``t``.
+then latches the firmware's e-stop at ``t`` and, the first time, sends one extra report at
+``t`` (off the report grid, next ``seq``; the state still goes through the uplink) so the
+controller and the log see ``stopped`` at once rather than up to one period later.
 """
 
 from __future__ import annotations
@@ -167,6 +169,7 @@ class AgentCore:
         self._fw = fw.estop(self.params, self._fw, t, self._rng)
         if not already:
             self._events.append({"t": t, "event": "estop", "seq": self._fw.cmd_seq})
+            self._report(t, on_grid=False)
 
     # ------------------------------------------------------------------ time
 
@@ -274,7 +277,8 @@ class AgentCore:
             t = before.last_cmd_t + self.params.watchdog_s
             self._events.append({"t": t, "event": "watchdog", "seq": after.cmd_seq})
 
-    def _report(self, tr: float) -> None:
+    def _report(self, tr: float, on_grid: bool = True) -> None:
+        """One report at ``tr``: state into the uplink, truth and link batch out at once."""
         before = self._fw
         s = self._fw = fw.advance(self.params, before, tr, self._rng)
         self._note_watchdog(before)
@@ -298,5 +302,6 @@ class AgentCore:
             tr, s.x, s.y, fw.wrap_angle(s.theta), s.v, s.w))))
         self._outbox.append(("link", wire.encode_link_batch(self.robot_id, tr, self._events)))
         self._events = []
-        self._report_k += 1
-        self._next_report = self.start_time + self._report_k * self.params.report_period_s
+        if on_grid:
+            self._report_k += 1
+            self._next_report = self.start_time + self._report_k * self.params.report_period_s

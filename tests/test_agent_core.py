@@ -190,10 +190,16 @@ def test_estop_latches_without_the_link():
     ok.on_estop(T0 + 1.0)  # ...but the e-stop does, at once
     s = ok.firmware_state
     assert s.estopped and s.v == 0.0
+    now = split(ok.advance(T0 + 1.0))  # an extra report, off the grid, says so at once
+    extra = wire.decode_state(now["state"][-1])
+    assert extra.stopped and extra.stamp == T0 + 1.0 and extra.seq == 11 and extra.v == 0.0
+    assert "estop" in [e["event"] for e in wire.decode_link_batch(now["link"][-1])["events"]]
+    assert ok.next_event_time() == pytest.approx(T0 + 1.1, abs=1e-9)  # the grid is unchanged
     pose = (s.x, s.y)
     for k in range(1, 20):
         ok.on_command(T0 + 1.0 + 0.1 * k, cmd(k, 0.0, 0.5, 0.0))
     out = ok.advance(T0 + 5.0)
+    assert [wire.decode_state(p).seq for p in split(out)["state"]] == list(range(12, 52))
     assert (ok.firmware_state.x, ok.firmware_state.y) == pose
     assert ok.counters["estopped"] == 19 and ok.counters["executed"] == 1
     assert all(wire.decode_state(p).stopped for p in split(out)["state"])

@@ -76,6 +76,7 @@ CMD_BAD = _variants(CMD) + [
     ("bool seq", {**CMD, "seq": True}),
     ("float seq", {**CMD, "seq": 1.0}),
     ("negative seq", {**CMD, "seq": -1}),
+    ("uint64 seq", {**CMD, "seq": 2**63}),
     ("string v", {**CMD, "v": "0.1"}),
     ("bool v", {**CMD, "v": False}),
     ("none w", {**CMD, "w": None}),
@@ -147,7 +148,7 @@ msgpack_values = st.recursive(
     lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=5),
     max_leaves=12,
 )
-field_values = st.sampled_from([0, 1, -1, 2**64 - 1, 0.5, -1e7, math.nan, math.inf, True, None, "1", b"\x01"])
+field_values = st.sampled_from([0, 1, -1, 2**63 - 1, 2**64 - 1, 0.5, -1e7, math.nan, math.inf, True, None, "1", b"\x01"])
 
 
 @settings(max_examples=300, deadline=None)

@@ -12,7 +12,7 @@ Delay distributions (``delay_ms`` is the mean, ``jitter_ms`` the standard deviat
     delivered delays follow the truncated normal on [0, inf): with ``a = -delay/jitter``,
     ``lam = phi(a) / (1 - Phi(a))``, mean = ``delay + jitter*lam``, variance =
     ``jitter^2 (1 + a*lam - lam^2)``. For ``jitter <= delay/3`` this differs from
-    (delay, jitter) by less than 0.5 %. :meth:`LinkParams.delay_moments` returns the exact
+    (delay, jitter) by less than 1 %. :meth:`LinkParams.delay_moments` returns the exact
     values. (Redraw, rather than clip, avoids a spike of zero-delay packets.)
 ``uniform``
     Uniform on ``[delay - sqrt(3) jitter, delay + sqrt(3) jitter]``, so ``jitter_ms`` is the

@@ -1,0 +1,290 @@
+"""The formation control laws: the paper's fixed-time prescribed-performance law
+(eqs. 26-32) and its baseline, the distance-based law of reference [15] (eq. 60).
+
+Both are pure: ``law(t, poses, v0, v0_dot) -> LawOutput``. Everything is
+vectorised over edges and robots; the only per-edge reduction is a scatter
+onto robots with ``np.bincount``.
+
+Outside the barrier's domain (a state that sampled or delayed operation can
+produce, never the ideal closed loop) the fixed-time law evaluates its
+barriers at the nearest interior point, so its commands stay finite, and it
+reports the breach per edge and per robot in the output.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .barriers import (
+    EdgeBounds,
+    PerformanceFunction,
+    angle_sigma,
+    sigma,
+    sigma_dz,
+    sigma_dz2,
+)
+
+__all__ = ["Graph", "LawOutput", "FixedTimePPC", "DistanceBaseline", "wrap_angle"]
+
+# Relative distance from a barrier boundary at which a breached state is
+# evaluated. Small enough to push hard away from the boundary, large enough
+# that sigma^3 f and its chain-rule derivative stay far from overflow.
+_INTERIOR = 1e-6
+
+
+def wrap_angle(a):
+    """Wrap angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+@dataclass(frozen=True)
+class Graph:
+    """The formation graph.
+
+    Attributes
+    ----------
+    n : number of robots.
+    edges : (l, 2) int array of robot indices (i, j), i.e. rows of 0..n-1.
+    d_des : (l,) desired distances [m].
+    """
+
+    n: int
+    edges: np.ndarray
+    d_des: np.ndarray
+
+    @property
+    def l(self) -> int:
+        return int(self.edges.shape[0])
+
+    def relative_positions(self, positions: np.ndarray) -> np.ndarray:
+        """p_ij = p_i - p_j of eq. (5), shape (l, 2)."""
+        return positions[self.edges[:, 0]] - positions[self.edges[:, 1]]
+
+    def scatter(self, per_edge: np.ndarray) -> np.ndarray:
+        """sum over j in N_i of per_edge terms oriented from i to j.
+
+        ``per_edge`` (l, 2) holds the term of p_ij for robot i; robot j gets its
+        negative (p_ji = -p_ij). Returns (n, 2).
+        """
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        out = np.empty((self.n, 2))
+        for c in range(2):
+            out[:, c] = np.bincount(i, per_edge[:, c], self.n) - np.bincount(j, per_edge[:, c], self.n)
+        return out
+
+
+@dataclass(frozen=True)
+class LawOutput:
+    """Commands and the quantities behind them, for one instant.
+
+    Attributes
+    ----------
+    v, w : (n,) linear [m/s] and angular [rad/s] velocity commands; always finite.
+    u : (n, 2) the virtual velocity u_i [m/s], world frame.
+    theta_d : (n,) desired heading atan2(u_iy, u_ix) [rad].
+    theta_d_rate : (n,) its analytic time derivative along the commanded motion [rad/s].
+    theta_error : (n,) theta_i - theta_id wrapped to (-pi, pi] [rad].
+    distance_errors : (l,) e_ij = d_ij - d_des [m].
+    z : (l,) eta_ij / beta_ij (NaN for laws without barriers).
+    sigma : (l,) barrier transform (NaN for laws without barriers).
+    edge_breach : (l,) bool, the edge's state is outside the barrier's domain.
+    angle_breach : (n,) bool, the robot's angle error is outside its prescribed bound.
+    """
+
+    v: np.ndarray
+    w: np.ndarray
+    u: np.ndarray
+    theta_d: np.ndarray
+    theta_d_rate: np.ndarray
+    theta_error: np.ndarray
+    distance_errors: np.ndarray
+    z: np.ndarray
+    sigma: np.ndarray
+    edge_breach: np.ndarray
+    angle_breach: np.ndarray
+
+
+def _heading_rate(u: np.ndarray, u_dot: np.ndarray) -> np.ndarray:
+    """d/dt atan2(u_y, u_x) = u^T H u_dot / |u|^2 with H = [[0, 1], [-1, 0]]; 0 where u = 0."""
+    num = u[:, 0] * u_dot[:, 1] - u[:, 1] * u_dot[:, 0]
+    den = np.einsum("ij,ij->i", u, u)
+    safe = den > 0.0
+    return np.where(safe, num / np.where(safe, den, 1.0), 0.0)
+
+
+def _finite(a: np.ndarray, limit: float = 1e12) -> np.ndarray:
+    """Replace NaN by 0 and clip to +-limit, so no command is ever non-finite."""
+    return np.clip(np.nan_to_num(a, nan=0.0, posinf=limit, neginf=-limit), -limit, limit)
+
+
+class FixedTimePPC:
+    """The paper's law, eqs. (26)-(32), with the analytic theta_id-dot.
+
+    Parameters
+    ----------
+    graph : the formation.
+    bounds : edge bounds fixed from the initial errors (see :func:`barriers.edge_bounds`).
+    k : (l,) edge gains k_ij.
+    k1w, k2w : (n,) angular gains.
+    theta_max : (n,) angle-error bound [rad], at most pi/2.
+    beta, beta_theta : performance functions of the squared distance errors and of the angle errors.
+    """
+
+    name = "fixed_time_ppc"
+
+    def __init__(
+        self,
+        graph: Graph,
+        bounds: EdgeBounds,
+        k: np.ndarray,
+        k1w: np.ndarray,
+        k2w: np.ndarray,
+        theta_max: np.ndarray,
+        beta: PerformanceFunction,
+        beta_theta: PerformanceFunction,
+    ) -> None:
+        self.graph = graph
+        self.bounds = bounds
+        self.k = np.broadcast_to(np.asarray(k, float), (graph.l,))
+        self.k1w = np.broadcast_to(np.asarray(k1w, float), (graph.n,))
+        self.k2w = np.broadcast_to(np.asarray(k2w, float), (graph.n,))
+        self.theta_max = np.broadcast_to(np.asarray(theta_max, float), (graph.n,))
+        self.beta = beta
+        self.beta_theta = beta_theta
+        self._zu = bounds.z_upper
+        self._zl = bounds.z_lower
+        self._z_hi = bounds.z_upper * (1.0 - _INTERIOR)
+        self._z_lo = -bounds.z_lower * (1.0 - _INTERIOR)
+
+    def virtual_velocity(self, t: float, positions: np.ndarray, v0: np.ndarray) -> np.ndarray:
+        """u_i of eq. (26), (n, 2) [m/s]."""
+        return self._edge_terms(t, positions, v0)[0]
+
+    def _edge_terms(self, t, positions, v0):
+        g = self.graph
+        p_ij = g.relative_positions(positions)
+        d_sq = np.einsum("ij,ij->i", p_ij, p_ij)
+        beta = self.beta(t)
+        z_raw = (d_sq - g.d_des**2) / beta
+        breach = (z_raw >= self._zu) | (z_raw <= -self._zl)
+        z = np.clip(z_raw, self._z_lo, self._z_hi)
+        s = sigma(z, self._zu, self._zl)
+        f = sigma_dz(z, self._zu, self._zl)
+        c = self.k * f / beta * s**3  # k_ij f / beta sigma^3, per edge
+        u = v0 - g.scatter(p_ij * c[:, None])
+        return u, p_ij, d_sq, beta, z_raw, z, s, f, c, breach
+
+    def __call__(self, t: float, poses: np.ndarray, v0: np.ndarray, v0_dot: np.ndarray) -> LawOutput:
+        """Commands for poses (n, 3) [x m, y m, theta rad] at time t [s].
+
+        v0, v0_dot : (2,) reference velocity [m/s] and its rate [m/s^2], world frame.
+        """
+        g = self.graph
+        positions = poses[:, :2]
+        theta = poses[:, 2]
+        u, p_ij, d_sq, beta, z_raw, z, s, f, c, breach = self._edge_terms(t, positions, v0)
+
+        theta_d = np.arctan2(u[:, 1], u[:, 0])
+        theta_err = wrap_angle(theta - theta_d)
+        b_th = self.beta_theta(t)
+        b_th_dot = self.beta_theta.derivative(t)
+        tmax = self.theta_max
+        z_th_raw = theta_err / b_th
+        angle_breach = np.abs(z_th_raw) >= tmax
+        z_th = np.clip(z_th_raw, -tmax * (1.0 - _INTERIOR), tmax * (1.0 - _INTERIOR))
+        theta_err_in = z_th * b_th
+        s_th = angle_sigma(z_th, tmax)
+
+        speed = np.sqrt(np.einsum("ij,ij->i", u, u))
+        v = speed / np.cos(theta_err_in)  # eq. (31)
+
+        # theta_id-dot through the chain rule. The robots' velocities are those the
+        # commands produce: p_dot_i = v_i [cos theta_i, sin theta_i] (= Q(theta~) u_i, eq. 33).
+        p_dot = v[:, None] * np.column_stack((np.cos(theta), np.sin(theta)))
+        p_dot_ij = g.relative_positions(p_dot)
+        beta_dot = self.beta.derivative(t)
+        eta_dot = 2.0 * np.einsum("ij,ij->i", p_ij, p_dot_ij)
+        z_dot_beta = eta_dot - beta_dot * z  # beta * dz/dt
+        s_dot = f * z_dot_beta / beta  # eq. (25)
+        f_over_beta_dot = (sigma_dz2(z, self._zu, self._zl) * z_dot_beta - beta_dot * f) / beta**2
+        c_dot = self.k * (f_over_beta_dot * s**3 + f / beta * 3.0 * s**2 * s_dot)
+        u_dot = v0_dot - g.scatter(p_dot_ij * c[:, None] + p_ij * c_dot[:, None])
+        theta_d_dot = _heading_rate(u, u_dot)
+
+        shrink = ((tmax**2 - z_th**2) / tmax**2) ** 2
+        w = (
+            -self.k1w * tmax**2 * b_th * s_th
+            + theta_err_in * b_th_dot / b_th
+            + theta_d_dot
+            - self.k2w * b_th * shrink * np.sqrt(np.abs(s_th)) * np.sign(s_th)
+        )  # eq. (32)
+        return LawOutput(
+            v=_finite(v),
+            w=_finite(w),
+            u=_finite(u),
+            theta_d=theta_d,
+            theta_d_rate=_finite(theta_d_dot),
+            theta_error=theta_err,
+            distance_errors=np.sqrt(d_sq) - g.d_des,
+            z=z_raw,
+            sigma=s,
+            edge_breach=breach,
+            angle_breach=angle_breach,
+        )
+
+
+class DistanceBaseline:
+    """The distance-based law of reference [15], eq. (60): no constraints.
+
+    Parameters
+    ----------
+    graph : the formation.
+    k : (l,) edge gains; kw : (n,) heading gains.
+    """
+
+    name = "distance_baseline"
+
+    def __init__(self, graph: Graph, k: np.ndarray, kw: np.ndarray) -> None:
+        self.graph = graph
+        self.k = np.broadcast_to(np.asarray(k, float), (graph.l,))
+        self.kw = np.broadcast_to(np.asarray(kw, float), (graph.n,))
+
+    def virtual_velocity(self, t: float, positions: np.ndarray, v0: np.ndarray) -> np.ndarray:
+        g = self.graph
+        p_ij = g.relative_positions(positions)
+        eta = np.einsum("ij,ij->i", p_ij, p_ij) - g.d_des**2
+        return v0 - g.scatter(p_ij * (self.k * eta)[:, None])
+
+    def __call__(self, t: float, poses: np.ndarray, v0: np.ndarray, v0_dot: np.ndarray) -> LawOutput:
+        g = self.graph
+        positions = poses[:, :2]
+        theta = poses[:, 2]
+        p_ij = g.relative_positions(positions)
+        d_sq = np.einsum("ij,ij->i", p_ij, p_ij)
+        eta = d_sq - g.d_des**2
+        u = v0 - g.scatter(p_ij * (self.k * eta)[:, None])
+        theta_d = np.arctan2(u[:, 1], u[:, 0])
+        theta_err = wrap_angle(theta - theta_d)
+        v = np.sqrt(np.einsum("ij,ij->i", u, u)) * np.cos(theta_err)
+        p_dot = v[:, None] * np.column_stack((np.cos(theta), np.sin(theta)))
+        p_dot_ij = g.relative_positions(p_dot)
+        eta_dot = 2.0 * np.einsum("ij,ij->i", p_ij, p_dot_ij)
+        u_dot = v0_dot - g.scatter(self.k[:, None] * (p_dot_ij * eta[:, None] + p_ij * eta_dot[:, None]))
+        theta_d_dot = _heading_rate(u, u_dot)
+        w = -self.kw * theta_err + theta_d_dot
+        nan_l = np.full(g.l, np.nan)
+        return LawOutput(
+            v=_finite(v),
+            w=_finite(w),
+            u=_finite(u),
+            theta_d=theta_d,
+            theta_d_rate=_finite(theta_d_dot),
+            theta_error=theta_err,
+            distance_errors=np.sqrt(d_sq) - g.d_des,
+            z=nan_l,
+            sigma=nan_l,
+            edge_breach=np.zeros(g.l, bool),
+            angle_breach=np.zeros(g.n, bool),
+        )

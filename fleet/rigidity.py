@@ -1,0 +1,211 @@
+"""Rigid graph theory of Section II-A: edge function, rigidity matrix, and the checks
+that a formation is minimally and infinitesimally rigid and realisable in the plane.
+
+Edges are given as an ``(l, 2)`` integer array of vertex *indices* (0..n-1);
+positions as an ``(n, 2)`` array [x m, y m] in the world frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+__all__ = [
+    "RigidityProblem",
+    "edge_function",
+    "rigidity_matrix",
+    "laman_redundant_edge",
+    "realise_distances",
+    "check_formation",
+]
+
+
+def edge_function(positions: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Phi(p) of eq. (1): squared length of every edge, shape (l,)."""
+    rel = positions[edges[:, 0]] - positions[edges[:, 1]]
+    return np.einsum("ij,ij->i", rel, rel)
+
+
+def rigidity_matrix(positions: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """R(p) = 1/2 dPhi/dp of eq. (2), shape (l, 2n).
+
+    Row k holds (p_i - p_j)^T in the columns of vertex i and its negative in
+    those of vertex j.
+    """
+    n = positions.shape[0]
+    l = edges.shape[0]
+    rel = positions[edges[:, 0]] - positions[edges[:, 1]]
+    r = np.zeros((l, n, 2))
+    rows = np.arange(l)
+    r[rows, edges[:, 0]] = rel
+    r[rows, edges[:, 1]] = -rel
+    return r.reshape(l, 2 * n)
+
+
+class RigidityProblem(ValueError):
+    """The formation graph or its distances fail a rigidity requirement.
+
+    ``edge`` is the index of the offending edge when one can be named,
+    ``vertices`` the vertex indices of the offending subgraph.
+    """
+
+    def __init__(self, message: str, edge: int | None = None, vertices: tuple[int, ...] = ()) -> None:
+        super().__init__(message)
+        self.edge = edge
+        self.vertices = vertices
+
+
+def laman_redundant_edge(n: int, edges: np.ndarray) -> tuple[int, tuple[int, ...]] | None:
+    """The (2, 3) pebble game: the first edge that over-braces a subgraph, or None.
+
+    A graph is Laman-independent when every subset of k >= 2 vertices spans at
+    most 2k - 3 edges. The pebble game inserts edges one at a time; an edge
+    whose endpoints cannot gather four pebbles lies in a subgraph that
+    already has 2k - 3 edges. Returns (edge index, vertices of that rigid
+    subgraph).
+    """
+    pebbles = [2] * n
+    out: list[list[int]] = [[] for _ in range(n)]  # directed edges v -> w: v "covers" the edge
+
+    def find_pebble(start: int, blocked: set[int]) -> bool:
+        # Depth-first search from `start` for a vertex with a free pebble,
+        # reversing the path so the pebble moves to `start`.
+        parent = {start: -1}
+        stack = [start]
+        while stack:
+            v = stack.pop()
+            for w in out[v]:
+                if w in parent or w in blocked:
+                    continue
+                parent[w] = v
+                if pebbles[w] > 0:
+                    pebbles[w] -= 1
+                    # reverse path start -> ... -> w
+                    x = w
+                    while parent[x] != -1:
+                        p = parent[x]
+                        out[p].remove(x)
+                        out[x].append(p)
+                        x = p
+                    pebbles[start] += 1
+                    return True
+                stack.append(w)
+        return False
+
+    def reach(start: int) -> set[int]:
+        seen = {start}
+        stack = [start]
+        while stack:
+            v = stack.pop()
+            for w in out[v]:
+                if w not in seen:
+                    seen.add(w)
+                    stack.append(w)
+        return seen
+
+    for k, (u, v) in enumerate(edges.tolist()):
+        while pebbles[u] < 2 and find_pebble(u, {v}):
+            pass
+        while pebbles[v] < 2 and find_pebble(v, {u}):
+            pass
+        if pebbles[u] + pebbles[v] < 4:
+            return k, tuple(sorted(reach(u) | reach(v)))
+        pebbles[u] -= 1
+        out[u].append(v)
+    return None
+
+
+def realise_distances(
+    n: int,
+    edges: np.ndarray,
+    distances: np.ndarray,
+    guess: np.ndarray,
+    rng: np.random.Generator,
+    attempts: int = 8,
+) -> np.ndarray | None:
+    """A planar configuration p* with ||p_i - p_j|| = d_ij on every edge, or None.
+
+    Solves the squared-distance equations by least squares, starting from
+    `guess` (the initial positions) and then from random configurations.
+    """
+    target = distances**2
+    scale = float(np.max(distances))
+
+    def residual(flat: np.ndarray) -> np.ndarray:
+        return (edge_function(flat.reshape(n, 2), edges) - target) / scale**2
+
+    starts = [guess.reshape(-1)] + [rng.normal(scale=scale, size=2 * n) for _ in range(attempts)]
+    for start in starts:
+        sol = least_squares(residual, start, xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=2000)
+        if np.max(np.abs(residual(sol.x))) < 1e-9:
+            return sol.x.reshape(n, 2)
+    return None
+
+
+@dataclass(frozen=True)
+class FormationCheck:
+    """Result of :func:`check_formation`: the realised desired shape and its rigidity rank."""
+
+    desired_positions: np.ndarray
+    rank: int
+
+
+def check_formation(
+    n: int,
+    edges: np.ndarray,
+    distances: np.ndarray,
+    guess: np.ndarray,
+    rng: np.random.Generator,
+) -> FormationCheck:
+    """Check that (edges, distances) define a minimally and infinitesimally rigid framework.
+
+    Raises
+    ------
+    RigidityProblem
+        naming the edge count, the over-braced edge and its subgraph, the
+        unrealisable distances, or the rank deficiency.
+    """
+    l = edges.shape[0]
+    if n < 2:
+        raise RigidityProblem("a formation needs at least two robots")
+    redundant = laman_redundant_edge(n, edges)
+    if redundant is not None:
+        k, vertices = redundant
+        raise RigidityProblem(
+            f"edge {k} over-braces the subgraph of vertices {list(vertices)} "
+            "(more than 2k-3 edges among k robots), so the graph is not minimally rigid",
+            edge=k,
+            vertices=vertices,
+        )
+    if l != 2 * n - 3:
+        raise RigidityProblem(
+            f"{l} edges for {n} robots: a minimally rigid graph in the plane has 2n-3 = {2 * n - 3}"
+        )
+    # Triangle inequality on every triangle of the graph gives a precise message
+    # for the commonest unrealisable input before the general solver runs.
+    length = {}
+    for k, (i, j) in enumerate(edges.tolist()):
+        length[frozenset((i, j))] = (k, distances[k])
+    for k, (i, j) in enumerate(edges.tolist()):
+        for m in range(n):
+            a, b = length.get(frozenset((i, m))), length.get(frozenset((j, m)))
+            if m in (i, j) or a is None or b is None:
+                continue
+            sides = sorted([distances[k], a[1], b[1]])
+            if sides[2] > sides[0] + sides[1] + 1e-12:
+                raise RigidityProblem(
+                    f"distances of edges {sorted([k, a[0], b[0]])} violate the triangle inequality",
+                    edge=k,
+                    vertices=tuple(sorted({i, j, m})),
+                )
+    desired = realise_distances(n, edges, distances, guess, rng)
+    if desired is None:
+        raise RigidityProblem("the desired distances cannot be realised in the plane")
+    rank = int(np.linalg.matrix_rank(rigidity_matrix(desired, edges), tol=1e-8 * float(np.max(distances))))
+    if rank != 2 * n - 3:
+        raise RigidityProblem(
+            f"the desired shape is not infinitesimally rigid: rank R(p*) = {rank}, expected {2 * n - 3}"
+        )
+    return FormationCheck(desired, rank)

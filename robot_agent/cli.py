@@ -1,0 +1,316 @@
+"""``robot-agent``: one emulated AmigoBot (firmware + Wi-Fi link) as its own process, over Zenoh.
+
+::
+
+    robot-agent --config FILE --id ID [--connect EP ...] [--listen EP ...]
+                [--zenoh-config FILE] [--parent-pid PID] [--verbose]
+
+The process is a thin shell around :class:`robot_agent.core.AgentCore` (pure logic, explicit
+time): Zenoh callbacks only stamp and enqueue samples; one loop feeds them to the core with
+their receive times, advances the core to the wall clock and publishes what it returns. The
+loop serves a list of cores over one session, so several robots can share a process.
+
+It stops its robot and exits 0 on SIGINT/SIGTERM, and also when ``--parent-pid`` is given and
+that process has gone (a controller killed with SIGKILL leaves no agent running). Exit 2: bad
+usage or configuration (one line on stderr); exit 3: a runtime fault (Zenoh cannot start).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from emulator.seeding import ODOMETRY, make_rng
+from fleet import wire
+from fleet.config import FleetConfig, load_config
+from fleet.errors import ConfigError, FleetError
+from fleet.transport import (
+    Clock,
+    SampleQueue,
+    WallClock,
+    add_zenoh_args,
+    declare_realtime_publisher,
+    has_endpoints,
+    zenoh_config_from_args,
+)
+from robot_agent.core import AgentCore
+
+#: Longest wait on the sample queue [s]: bounds how late a signal or parent loss is seen.
+MAX_WAIT_S = 0.1
+#: How often the parent process is checked [s].
+PARENT_POLL_S = 0.2
+
+TAG_CMD = "cmd"
+TAG_ESTOP = "estop"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="robot-agent",
+        description="One emulated AmigoBot (firmware and Wi-Fi link) driven over Zenoh.",
+    )
+    parser.add_argument("--config", required=True, metavar="FILE", help="fleet configuration (YAML)")
+    parser.add_argument("--id", required=True, type=int, metavar="ID", help="robot id in the configuration")
+    parser.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                        help="exit (after stopping the robot) when this process is gone")
+    parser.add_argument("--verbose", "-v", action="store_true",
+                        help="print a start line and the counters at exit on stderr")
+    add_zenoh_args(parser)
+    return parser
+
+
+def build_core(config: FleetConfig, robot_id: int, start_time: float) -> AgentCore:
+    """The agent logic for ``robot_id`` of ``config``, starting at ``start_time`` [s].
+
+    Raises
+    ------
+    ConfigError
+        ``robot_id`` is not in the configuration.
+    """
+    if robot_id not in config.robot_ids:
+        ids = ", ".join(str(i) for i in config.robot_ids)
+        raise ConfigError("--id", f"no robot with this id in the configuration (ids: {ids})", robot_id)
+    downlink, uplink = config.network.link_models(robot_id)
+    odom_rng = make_rng(config.network.seed, robot_id, ODOMETRY) if config.robot_model.noisy else None
+    return AgentCore(
+        fleet_id=config.fleet_id,
+        robot_id=robot_id,
+        initial_pose=config.robot(robot_id).pose,
+        firmware=config.robot_model,
+        downlink=downlink,
+        uplink=uplink,
+        start_time=start_time,
+        odom_rng=odom_rng,
+    )
+
+
+# --------------------------------------------------------------------------- stop conditions
+
+
+class StopFlag:
+    """Set by signal handlers, by the parent watch, or by code; read by the loop."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.reason = ""
+
+    def set(self, reason: str) -> None:
+        if not self._event.is_set():
+            self.reason = reason
+            self._event.set()
+
+    def __bool__(self) -> bool:
+        return self._event.is_set()
+
+
+def install_signal_handlers(stop: StopFlag) -> None:
+    """SIGINT and SIGTERM set ``stop`` (the loop then stops the robot and exits 0)."""
+    def handler(signum: int, _frame: Any) -> None:
+        stop.set(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def parent_watch(parent_pid: int | None) -> Callable[[], bool]:
+    """A check that returns True once ``parent_pid`` has gone (always False for None).
+
+    Polled by the loop every :data:`PARENT_POLL_S`. The agent does not use Linux's
+    PR_SET_PDEATHSIG: it fires when the parent *thread* that spawned the agent ends, which would
+    kill agents spawned from a worker thread of a live controller.
+    """
+    if parent_pid is None:
+        return lambda: False
+    was_child = os.getppid() == parent_pid
+
+    def gone() -> bool:
+        if was_child and os.getppid() != parent_pid:
+            return True  # re-parented: our parent exited
+        try:
+            os.kill(parent_pid, 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:
+            return False  # exists, owned by someone else
+        return False
+
+    return gone
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+@dataclass
+class RobotSlot:
+    """One core served by the session, with its Zenoh entities."""
+
+    robot_id: int
+    core: AgentCore
+    publishers: dict[str, zenoh.Publisher] = field(default_factory=dict)
+    token: Any = None
+    subscriber: Any = None
+
+
+class AgentLoop:
+    """Serve a list of :class:`AgentCore` over one Zenoh session.
+
+    Use as a context manager: ``__enter__`` declares, per robot, the command subscriber, the
+    state/link/truth publishers and the liveliness token, plus one e-stop subscriber for all;
+    ``__exit__`` undeclares them. :meth:`run` loops until ``stop`` is set.
+    """
+
+    def __init__(self, session: zenoh.Session, fleet_id: str, cores: dict[int, AgentCore],
+                 clock: Clock | None = None) -> None:
+        self.session = session
+        self.fleet_id = fleet_id
+        self.clock = clock or WallClock()
+        self.queue = SampleQueue(clock=self.clock)
+        self.slots = {rid: RobotSlot(rid, core) for rid, core in cores.items()}
+        self._by_key: dict[str, RobotSlot] = {}
+        self._estop_sub: Any = None
+        self.published = 0
+
+    def __enter__(self) -> AgentLoop:
+        s = self.session
+        for rid, slot in self.slots.items():
+            slot.publishers = {
+                "state": declare_realtime_publisher(s, wire.state_key(self.fleet_id, rid)),
+                "link": s.declare_publisher(wire.link_key(self.fleet_id, rid)),
+                "truth": s.declare_publisher(wire.truth_key(self.fleet_id, rid)),
+            }
+            key = wire.cmd_key(self.fleet_id, rid)
+            self._by_key[key] = slot
+            slot.subscriber = s.declare_subscriber(key, self.queue.callback(TAG_CMD))
+        self._estop_sub = s.declare_subscriber(wire.estop_key(self.fleet_id), self.queue.callback(TAG_ESTOP))
+        for rid, slot in self.slots.items():
+            slot.token = s.liveliness().declare_token(wire.alive_key(self.fleet_id, rid))
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for slot in self.slots.values():
+            for entity in (slot.token, slot.subscriber, *slot.publishers.values()):
+                if entity is not None:
+                    try:
+                        entity.undeclare()
+                    except zenoh.ZError:
+                        pass
+            slot.token = slot.subscriber = None
+            slot.publishers = {}
+        if self._estop_sub is not None:
+            try:
+                self._estop_sub.undeclare()
+            except zenoh.ZError:
+                pass
+            self._estop_sub = None
+
+    def step(self, timeout: float) -> None:
+        """Wait up to ``timeout`` [s] for samples, feed them to the cores, advance and publish."""
+        first = self.queue.get(timeout)
+        if first is not None:
+            for item in (first, *self.queue.drain()):
+                if item.tag == TAG_CMD:
+                    slot = self._by_key.get(item.key)
+                    if slot is not None:
+                        slot.core.on_command(item.t, item.payload)
+                elif item.tag == TAG_ESTOP:
+                    for slot in self.slots.values():
+                        slot.core.on_estop(item.t)
+        self.advance(self.clock.now())
+
+    def advance(self, now: float) -> None:
+        """Advance every core to ``now`` [s] and publish what is due."""
+        for slot in self.slots.values():
+            for kind, payload in slot.core.advance(now):
+                pub = slot.publishers.get(kind)
+                if pub is not None:
+                    pub.put(payload)
+                    self.published += 1
+
+    def time_to_next_event(self) -> float:
+        now = self.clock.now()
+        nxt = min(slot.core.next_event_time() for slot in self.slots.values())
+        return min(max(nxt - now, 0.0), MAX_WAIT_S)
+
+    def run(self, stop: StopFlag, parent_gone: Callable[[], bool] = lambda: False) -> None:
+        """Loop until ``stop`` is set or the parent is gone, then stop every robot."""
+        next_parent_check = self.clock.now()
+        while not stop:
+            self.step(self.time_to_next_event())
+            now = self.clock.now()
+            if now >= next_parent_check:
+                next_parent_check = now + PARENT_POLL_S
+                if parent_gone():
+                    stop.set("parent gone")
+        self.stop_robots()
+
+    def stop_robots(self, linger_s: float = 0.5) -> None:
+        """Hold every robot (as an e-stop does) and keep serving until each has reported it.
+
+        Serving goes on until every core has sent one more state report (at most one report
+        period later) or ``linger_s`` [s] passed, so the last report on the wire says
+        ``stopped``.
+        """
+        now = self.clock.now()
+        sent = {}
+        for rid, slot in self.slots.items():
+            slot.core.on_estop(now)
+            sent[rid] = slot.core.counters["reports_sent"]
+        self.advance(now)
+        deadline = now + linger_s
+        while self.clock.now() < deadline:
+            if all(slot.core.counters["reports_sent"] > sent[rid] for rid, slot in self.slots.items()):
+                break
+            self.step(min(self.time_to_next_event(), max(deadline - self.clock.now(), 0.0)))
+        self.advance(self.clock.now())
+
+
+# --------------------------------------------------------------------------- main
+
+
+def _fail(code: int, message: str) -> int:
+    print(f"robot-agent: {message}", file=sys.stderr)
+    return code
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    stop = StopFlag()
+    install_signal_handlers(stop)
+    parent_gone = parent_watch(args.parent_pid)
+    clock = WallClock()
+    try:
+        config = load_config(args.config)
+        core = build_core(config, args.id, clock.now())
+        conf = zenoh_config_from_args(args, extra=config.zenoh)
+    except ConfigError as exc:
+        return _fail(2, str(exc))
+    if not has_endpoints(conf):
+        print("robot-agent: warning: no --listen/--connect endpoint and none in the configuration; "
+              "this agent can reach nobody", file=sys.stderr)
+    try:
+        with zenoh.open(conf) as session:
+            with AgentLoop(session, config.fleet_id, {args.id: core}, clock) as loop:
+                if args.verbose:
+                    print(f"robot-agent: robot {args.id} of fleet {config.fleet_id!r} up "
+                          f"(pid {os.getpid()})", file=sys.stderr, flush=True)
+                loop.run(stop, parent_gone)
+    except zenoh.ZError as exc:
+        return _fail(3, f"Zenoh failed: {exc}")
+    except FleetError as exc:
+        return _fail(3, str(exc))
+    if args.verbose:
+        print(f"robot-agent: robot {args.id} stopped ({stop.reason}); counters {core.counters}",
+              file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""fleet.transport: Zenoh configuration precedence, CLI options, callback-free queues."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import pytest
+import zenoh
+
+from fleet.errors import ConfigError
+from fleet.transport import (
+    REALTIME_QOS,
+    LatestValue,
+    Received,
+    SampleQueue,
+    WallClock,
+    add_zenoh_args,
+    declare_command_publisher,
+    has_endpoints,
+    zenoh_config,
+    zenoh_config_from_args,
+)
+
+from conftest import endpoint, free_port, loopback_zenoh_config
+
+
+def _get(conf: zenoh.Config, key: str):
+    return json.loads(conf.get_json(key))
+
+
+def test_defaults_no_scouting_explicit_endpoints():
+    conf = zenoh_config(connect=["tcp/127.0.0.1:7447"])
+    assert _get(conf, "scouting/multicast/enabled") is False
+    assert _get(conf, "scouting/gossip/enabled") is False
+    assert _get(conf, "mode") == "peer"
+    assert _get(conf, "listen/endpoints") == []
+    assert _get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert has_endpoints(conf)
+    assert not has_endpoints(zenoh_config())
+
+
+def test_extra_passes_through_and_cli_endpoints_win():
+    extra = {"mode": "client", "connect": {"endpoints": ["tcp/10.0.0.1:7447"]},
+             "transport": {"unicast": {"max_links": 2}}, "scouting": {"multicast": {"enabled": True}}}
+    conf = zenoh_config(connect=["tcp/127.0.0.1:1"], extra=extra)
+    assert _get(conf, "mode") == "client"
+    assert _get(conf, "transport/unicast/max_links") == 2
+    assert _get(conf, "scouting/multicast/enabled") is True  # explicit setting kept
+    assert _get(conf, "connect/endpoints") == ["tcp/127.0.0.1:1"]
+
+
+def test_config_file_beats_extra(tmp_path):
+    path = tmp_path / "z.json5"
+    path.write_text("{ mode: 'client', transport: { unicast: { max_links: 3 } }, // comment\n }")
+    conf = zenoh_config(listen=["tcp/127.0.0.1:2"], extra={"transport": {"unicast": {"max_links": 2}},
+                                                           "mode": "peer"}, config_file=path)
+    assert _get(conf, "mode") == "client"
+    assert _get(conf, "transport/unicast/max_links") == 3
+    assert _get(conf, "scouting/multicast/enabled") is False
+    assert _get(conf, "listen/endpoints") == ["tcp/127.0.0.1:2"]
+
+
+def test_bad_settings_raise_config_error(tmp_path):
+    with pytest.raises(ConfigError, match=r"^zenoh\.bogus\.key: not accepted by Zenoh"):
+        zenoh_config(extra={"bogus": {"key": 1}})
+    with pytest.raises(ConfigError, match=r"^--zenoh-config: cannot load"):
+        zenoh_config(config_file=tmp_path / "missing.json5")
+
+
+def test_add_zenoh_args():
+    parser = add_zenoh_args(argparse.ArgumentParser())
+    args = parser.parse_args(["--connect", "tcp/127.0.0.1:1", "tcp/127.0.0.1:2", "--listen", "tcp/127.0.0.1:3",
+                              "--connect", "tcp/127.0.0.1:4"])
+    assert args.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2", "tcp/127.0.0.1:4"]
+    assert args.listen == ["tcp/127.0.0.1:3"] and args.zenoh_config is None
+    conf = zenoh_config_from_args(args)
+    assert _get(conf, "connect/endpoints") == args.connect
+
+
+def test_sample_queue_never_blocks_when_full():
+    q = SampleQueue(maxsize=2)
+    for k in range(5):
+        q.put(Received("cmd", "k", float(k), b"x"))
+    assert len(q) == 2 and q.dropped == 3
+    assert [r.t for r in q.drain()] == [0.0, 1.0]
+    t0 = time.monotonic()
+    assert q.get(0.05) is None and time.monotonic() - t0 < 1.0
+    assert q.get(0) is None
+
+
+def test_wall_clock_is_unix_time():
+    assert WallClock().now() == pytest.approx(time.time(), abs=0.1)
+
+
+@pytest.mark.process
+def test_pub_sub_over_loopback_with_queues():
+    port = free_port()
+    with zenoh.open(loopback_zenoh_config(listen_port=port)) as a, \
+            zenoh.open(loopback_zenoh_config(connect_ports=[port])) as b:
+        q, latest = SampleQueue(), LatestValue()
+        subs = [a.declare_subscriber("t/cmd", q.callback("cmd")),
+                a.declare_subscriber("t/state/*", latest.callback("state"))]
+        pub = declare_command_publisher(b, "t/cmd")
+        assert pub.priority == REALTIME_QOS["priority"]
+        assert pub.congestion_control == zenoh.CongestionControl.DROP
+        deadline = time.monotonic() + 5.0
+        while q.get(0.05) is None:  # wait for the route
+            pub.put(b"warmup")
+            assert time.monotonic() < deadline
+        q.drain()
+        pub.put(b"hello")
+        item = q.get(2.0)
+        assert item is not None and item.payload == b"hello" and item.tag == "cmd" and item.key == "t/cmd"
+        assert item.t == pytest.approx(time.time(), abs=1.0)
+        for k in range(20):
+            b.put("t/state/1", str(k).encode())
+        b.put("t/state/2", b"x")
+        assert latest.wait(2.0)
+        deadline = time.monotonic() + 2.0
+        got: dict = {}
+        while (got.get("t/state/1") is None or got["t/state/1"].payload != b"19") and time.monotonic() < deadline:
+            got.update(latest.take())
+            time.sleep(0.01)
+        assert got["t/state/1"].payload == b"19" and got["t/state/2"].payload == b"x"
+        for sub in subs:
+            sub.undeclare()

@@ -90,10 +90,14 @@ def _insert(conf: zenoh.Config, path: str, value: Any, origin: str) -> None:
                           f"not accepted by Zenoh ({_zerror_text(exc)})", value) from None
 
 
-def _zerror_text(exc: Exception) -> str:
-    text = str(exc).split(" at /", 1)[0]
-    match = re.fullmatch(r'Str\("(.*)"\)', text)
-    return match.group(1) if match else text
+def zenoh_error_text(exc: BaseException) -> str:
+    """A Zenoh error's message without Rust source locations or ``Str("...")`` wrappers."""
+    text = re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", str(exc)).strip()
+    text = re.sub(r'Str\("(.*?)"\)', r"\1", text)
+    return text
+
+
+_zerror_text = zenoh_error_text
 
 
 def zenoh_config(

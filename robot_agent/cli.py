@@ -40,6 +40,7 @@ from fleet.transport import (
     declare_realtime_publisher,
     has_endpoints,
     zenoh_config_from_args,
+    zenoh_error_text,
 )
 from robot_agent.core import AgentCore
 
@@ -303,7 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           f"(pid {os.getpid()})", file=sys.stderr, flush=True)
                 loop.run(stop, parent_gone)
     except zenoh.ZError as exc:
-        return _fail(3, f"Zenoh failed: {exc}")
+        return _fail(3, f"Zenoh failed: {zenoh_error_text(exc)}")
     except FleetError as exc:
         return _fail(3, str(exc))
     if args.verbose:

@@ -335,3 +335,18 @@ def test_bad_config_and_unknown_id_exit_2(tmp_path):
         out, err = proc.communicate(timeout=30)
         assert proc.returncode == 2, (args, err)
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+def test_zenoh_failure_exits_3(tmp_path):
+    import socket
+
+    config = write_config(tmp_path, network=_perfect())
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        args = ["--config", str(config), "--id", "1", "--listen", endpoint(busy.getsockname()[1])]
+        proc = run_python("import sys; from robot_agent.cli import main; sys.exit(main(sys.argv[1:]))", *args,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 3, err
+    assert len(err.strip().splitlines()) == 1 and "Address already in use" in err and ".rs:" not in err

@@ -34,7 +34,6 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
-import zstandard
 from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -409,9 +408,15 @@ class LogContents:
         return item[1].decode() if item else None
 
 
-# Errors that mean "the file ends here" when reading a truncated or damaged file.
+try:  # mcap's own dependency; imported only for its error type
+    from zstandard import ZstdError as _ZstdError
+except ImportError:  # pragma: no cover
+    _ZstdError = RuntimeError
+
+# Errors that mean "the file ends here" when reading a truncated or damaged file
+# (lz4 raises RuntimeError on a cut frame).
 _TRUNCATION_ERRORS = (McapError, EOFError, struct.error, ValueError, KeyError,
-                      zstandard.ZstdError, RuntimeError, UnicodeDecodeError)
+                      _ZstdError, RuntimeError, UnicodeDecodeError)
 
 
 def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = None) -> LogContents:

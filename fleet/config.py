@@ -1,0 +1,505 @@
+"""Configuration loading and validation (../shared/CONTRACTS.md, section 2).
+
+``load_config(path)`` returns a frozen :class:`FleetConfig` or raises
+:class:`~fleet.errors.ConfigError` naming the offending field path, the value
+and what was expected. Nothing is started before a configuration is valid.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import yaml
+
+from emulator.firmware import FirmwareParams
+from emulator.link import NetworkParams
+
+from .barriers import PerformanceFunction
+from .errors import ConfigError
+from .expr import Expression, ExpressionError, parse_expression
+from .rigidity import RigidityProblem, check_formation
+
+__all__ = [
+    "FleetConfig",
+    "RobotSpec",
+    "FormationSpec",
+    "PPCParams",
+    "BaselineParams",
+    "ControllerConfig",
+    "RuntimeConfig",
+    "LAWS",
+    "load_config",
+    "parse_config",
+]
+
+LAWS = ("fixed_time_ppc", "distance_baseline")
+AGENT_LOSS_POLICIES = ("stop", "continue")
+_ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+# ---------------------------------------------------------------- value checks
+
+
+def _check_keys(mapping: Mapping, allowed: tuple[str, ...], path: str, required: tuple[str, ...] = ()) -> None:
+    for key in mapping:
+        if key not in allowed:
+            where = f"{path}.{key}" if path else str(key)
+            hint = difflib.get_close_matches(str(key), allowed, n=1)
+            suggestion = f"; did you mean {hint[0]!r}?" if hint else f"; valid keys: {', '.join(allowed)}"
+            raise ConfigError(where, f"unknown key{suggestion}")
+    for key in required:
+        if key not in mapping:
+            raise ConfigError(f"{path}.{key}" if path else key, "is required")
+
+
+def _mapping(value: Any, path: str) -> Mapping:
+    if not isinstance(value, Mapping):
+        raise ConfigError(path, f"expected a mapping, got {type(value).__name__}", value)
+    return value
+
+
+def _number(value: Any, path: str, *, positive: bool = False, nonnegative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(path, "expected a number", value)
+    x = float(value)
+    if not math.isfinite(x):
+        raise ConfigError(path, "expected a finite number", value)
+    if positive and x <= 0.0:
+        raise ConfigError(path, "expected a positive number", value)
+    if nonnegative and x < 0.0:
+        raise ConfigError(path, "expected a non-negative number", value)
+    return x
+
+
+def _per_item(value: Any, count: int, what: str, path: str, **checks: bool) -> np.ndarray:
+    """One number for all, or a list of exactly `count` numbers (one per `what`)."""
+    if isinstance(value, (list, tuple)):
+        if len(value) != count:
+            raise ConfigError(path, f"expected one number or {count} (one per {what}), got {len(value)}")
+        return np.array([_number(v, f"{path}[{i}]", **checks) for i, v in enumerate(value)])
+    return np.full(count, _number(value, path, **checks))
+
+
+def _string(value: Any, path: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise ConfigError(path, "expected a non-empty string", value)
+    return value
+
+
+# ------------------------------------------------------------------ records
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """One robot: positive integer id and initial pose (x m, y m, theta rad), world frame."""
+
+    id: int
+    pose: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class FormationSpec:
+    """The formation graph in robot ids and as indices into the robot list.
+
+    edges_ids : tuple of (id_i, id_j) in config order.
+    edges : (l, 2) int array of robot indices.
+    distances : (l,) desired distances [m].
+    desired_positions : (n, 2) one realisation of the desired shape [m].
+    """
+
+    edges_ids: tuple[tuple[int, int], ...]
+    edges: np.ndarray
+    distances: np.ndarray
+    desired_positions: np.ndarray
+
+
+@dataclass(frozen=True)
+class PPCParams:
+    """Parameters of the fixed-time prescribed-performance law (eqs. 19-32).
+
+    Per-edge arrays (l,): k, sensing_range [m], safe_distance [m]; per-robot (n,): k1w, k2w,
+    theta_max [rad]. mu [m]. beta and beta_theta: eq. (19).
+    """
+
+    k: np.ndarray
+    k1w: np.ndarray
+    k2w: np.ndarray
+    sensing_range: np.ndarray
+    safe_distance: np.ndarray
+    mu: float
+    theta_max: np.ndarray
+    beta: PerformanceFunction
+    beta_theta: PerformanceFunction
+
+
+@dataclass(frozen=True)
+class BaselineParams:
+    """Gains of the distance-based law of reference [15], eq. (60): k per edge, kw per robot."""
+
+    k: np.ndarray
+    kw: np.ndarray
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    law: str
+    fixed_time_ppc: PPCParams
+    distance_baseline: BaselineParams
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How the real-time run meets its agents.
+
+    listen : Zenoh endpoints the controller listens on (empty: a free loopback port).
+    startup_timeout_s : how long to wait for every agent's liveliness token.
+    on_agent_loss : "stop" (stop all, exit 3) or "continue" (keep controlling the others).
+    """
+
+    listen: tuple[str, ...] = ()
+    startup_timeout_s: float = 20.0
+    on_agent_loss: str = "stop"
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """A validated configuration. ``raw`` is the YAML mapping as loaded, ``source_text`` the file text."""
+
+    name: str
+    fleet_id: str
+    duration_s: float
+    rate_hz: float
+    robots: tuple[RobotSpec, ...]
+    robot_model: FirmwareParams
+    formation: FormationSpec
+    reference_velocity: tuple[Expression, Expression]
+    controller: ControllerConfig
+    network: NetworkParams
+    logging_mcap: str
+    zenoh: Mapping[str, Any]
+    runtime: RuntimeConfig
+    raw: Mapping[str, Any] = field(repr=False)
+    source_text: str = field(repr=False, default="")
+    source_path: str = ""
+
+    @property
+    def robot_ids(self) -> tuple[int, ...]:
+        return tuple(r.id for r in self.robots)
+
+    @property
+    def n(self) -> int:
+        return len(self.robots)
+
+    def robot(self, robot_id: int) -> RobotSpec:
+        for r in self.robots:
+            if r.id == robot_id:
+                return r
+        raise KeyError(robot_id)
+
+    def initial_poses(self) -> np.ndarray:
+        """(n, 3) array of initial poses [x m, y m, theta rad]."""
+        return np.array([r.pose for r in self.robots], dtype=float)
+
+    def v0(self, t: float) -> np.ndarray:
+        """Reference velocity v0(t) [m/s], shape (2,)."""
+        return np.array([self.reference_velocity[0](t), self.reference_velocity[1](t)])
+
+    def v0_dot(self, t: float) -> np.ndarray:
+        """dv0/dt [m/s^2], shape (2,)."""
+        return np.array([self.reference_velocity[0].rate(t), self.reference_velocity[1].rate(t)])
+
+    def with_law(self, law: str) -> "FleetConfig":
+        """The same configuration driven by another law (validated like the file's)."""
+        if law not in LAWS:
+            raise ConfigError("controller.law", f"expected one of {', '.join(LAWS)}", law)
+        raw = dict(self.raw)
+        raw["controller"] = {**dict(raw.get("controller") or {}), "law": law}
+        return parse_config(raw, self.source_text, self.source_path)
+
+    def with_overrides(self, **top_level: Any) -> "FleetConfig":
+        """The same configuration with top-level keys replaced, re-validated."""
+        raw = {**dict(self.raw), **top_level}
+        return parse_config(raw, self.source_text, self.source_path)
+
+
+# ------------------------------------------------------------------ sections
+
+_TOP_KEYS = (
+    "name",
+    "fleet_id",
+    "duration_s",
+    "rate_hz",
+    "robots",
+    "robot_model",
+    "formation",
+    "reference_velocity",
+    "controller",
+    "network",
+    "logging",
+    "zenoh",
+    "runtime",
+)
+
+
+def _robots(value: Any) -> tuple[RobotSpec, ...]:
+    if not isinstance(value, list) or not value:
+        raise ConfigError("robots", "expected a non-empty list of {id, pose}", value)
+    robots: list[RobotSpec] = []
+    seen: dict[int, int] = {}
+    for k, item in enumerate(value):
+        path = f"robots[{k}]"
+        item = _mapping(item, path)
+        _check_keys(item, ("id", "pose"), path, required=("id", "pose"))
+        rid = item["id"]
+        if isinstance(rid, bool) or not isinstance(rid, int) or rid <= 0:
+            raise ConfigError(f"{path}.id", "expected a positive integer", rid)
+        if rid in seen:
+            raise ConfigError(f"{path}.id", f"duplicate robot id (also robots[{seen[rid]}])", rid)
+        seen[rid] = k
+        pose = item["pose"]
+        if not isinstance(pose, (list, tuple)) or len(pose) != 3:
+            raise ConfigError(f"{path}.pose", "expected [x, y, theta]", pose)
+        robots.append(RobotSpec(rid, tuple(_number(p, f"{path}.pose[{i}]") for i, p in enumerate(pose))))
+    return tuple(robots)
+
+
+def _formation(value: Any, robots: tuple[RobotSpec, ...]) -> FormationSpec:
+    value = _mapping(value, "formation")
+    _check_keys(value, ("edges", "distances"), "formation", required=("edges", "distances"))
+    edges_raw, dist_raw = value["edges"], value["distances"]
+    if not isinstance(edges_raw, list) or not edges_raw:
+        raise ConfigError("formation.edges", "expected a non-empty list of [id_i, id_j]", edges_raw)
+    index = {r.id: k for k, r in enumerate(robots)}
+    edges_ids: list[tuple[int, int]] = []
+    seen: set[frozenset[int]] = set()
+    for k, e in enumerate(edges_raw):
+        path = f"formation.edges[{k}]"
+        if not isinstance(e, (list, tuple)) or len(e) != 2:
+            raise ConfigError(path, "expected [id_i, id_j]", e)
+        for rid in e:
+            if isinstance(rid, bool) or not isinstance(rid, int) or rid not in index:
+                raise ConfigError(path, f"names unknown robot {rid!r}; robots are {sorted(index)}", e)
+        if e[0] == e[1]:
+            raise ConfigError(path, "an edge joins two different robots", e)
+        key = frozenset(e)
+        if key in seen:
+            raise ConfigError(path, "duplicate edge", e)
+        seen.add(key)
+        edges_ids.append((int(e[0]), int(e[1])))
+    if not isinstance(dist_raw, list) or len(dist_raw) != len(edges_ids):
+        got = len(dist_raw) if isinstance(dist_raw, list) else dist_raw
+        raise ConfigError("formation.distances", f"expected a list of {len(edges_ids)} distances (one per edge)", got)
+    distances = np.array([_number(d, f"formation.distances[{k}]", positive=True) for k, d in enumerate(dist_raw)])
+    edges = np.array([[index[i], index[j]] for i, j in edges_ids], dtype=np.intp)
+    positions = np.array([r.pose[:2] for r in robots])
+    rng = np.random.default_rng(0)  # a deterministic search for the desired shape
+    try:
+        check = check_formation(len(robots), edges, distances, positions, rng)
+    except RigidityProblem as problem:
+        path = "formation.edges" if problem.edge is None else f"formation.edges[{problem.edge}]"
+        ids = [robots[v].id for v in problem.vertices]
+        detail = f" (robots {ids})" if ids else ""
+        raise ConfigError(path, f"{problem}{detail}") from None
+    return FormationSpec(tuple(edges_ids), edges, distances, check.desired_positions)
+
+
+def _performance(value: Any, path: str, default: Mapping[str, float]) -> PerformanceFunction:
+    value = _mapping(value if value is not None else default, path)
+    _check_keys(value, ("initial", "final", "rate"), path)
+    merged = {**default, **value}
+    initial = _number(merged["initial"], f"{path}.initial", positive=True)
+    final = _number(merged["final"], f"{path}.final", positive=True)
+    rate = _number(merged["rate"], f"{path}.rate", positive=True)
+    if final >= initial:
+        raise ConfigError(f"{path}.final", f"must be below initial ({initial})", final)
+    return PerformanceFunction(initial, final, rate)
+
+
+_PPC_DEFAULTS: dict[str, Any] = {
+    "k": 1.0,
+    "k1w": 1.0,
+    "k2w": 0.1,
+    "sensing_range": 5.0,
+    "safe_distance": 0.6,
+    "mu": 0.12,
+    "theta_max": math.pi / 2,
+    "beta": {"initial": 1.0, "final": 0.1, "rate": 0.025},
+    "beta_theta": {"initial": 1.0, "final": 0.1, "rate": 0.03},
+}
+_BASELINE_DEFAULTS: dict[str, Any] = {"k": 2.0, "kw": 3.0}
+
+
+def _controller(value: Any, n: int, formation: FormationSpec) -> ControllerConfig:
+    value = _mapping(value if value is not None else {}, "controller")
+    _check_keys(value, ("law", "fixed_time_ppc", "distance_baseline"), "controller")
+    law = value.get("law", "fixed_time_ppc")
+    if law not in LAWS:
+        raise ConfigError("controller.law", f"expected one of {', '.join(LAWS)}", law)
+    l = len(formation.edges_ids)
+    p = "controller.fixed_time_ppc"
+    ppc_raw = _mapping(value.get("fixed_time_ppc") or {}, p)
+    _check_keys(ppc_raw, tuple(_PPC_DEFAULTS), p)
+    ppc = {**_PPC_DEFAULTS, **ppc_raw}
+    theta_max = _per_item(ppc["theta_max"], n, "robot", f"{p}.theta_max", positive=True)
+    if np.any(theta_max > math.pi / 2 + 1e-12):
+        raise ConfigError(f"{p}.theta_max", "must be at most pi/2 (eq. 31 is singular at pi/2)", ppc["theta_max"])
+    params = PPCParams(
+        k=_per_item(ppc["k"], l, "edge", f"{p}.k", positive=True),
+        k1w=_per_item(ppc["k1w"], n, "robot", f"{p}.k1w", positive=True),
+        k2w=_per_item(ppc["k2w"], n, "robot", f"{p}.k2w", positive=True),
+        sensing_range=_per_item(ppc["sensing_range"], l, "edge", f"{p}.sensing_range", positive=True),
+        safe_distance=_per_item(ppc["safe_distance"], l, "edge", f"{p}.safe_distance", positive=True),
+        mu=_number(ppc["mu"], f"{p}.mu", positive=True),
+        theta_max=theta_max,
+        beta=_performance(ppc_raw.get("beta"), f"{p}.beta", _PPC_DEFAULTS["beta"]),
+        beta_theta=_performance(ppc_raw.get("beta_theta"), f"{p}.beta_theta", _PPC_DEFAULTS["beta_theta"]),
+    )
+    for k in range(l):
+        d = formation.distances[k]
+        if params.safe_distance[k] >= d:
+            raise ConfigError(
+                f"{p}.safe_distance",
+                f"must be below the desired distance {d:g} m of edge {list(formation.edges_ids[k])}",
+                float(params.safe_distance[k]),
+            )
+        if d >= params.sensing_range[k]:
+            raise ConfigError(
+                f"formation.distances[{k}]",
+                f"desired distance must be below the sensing range {params.sensing_range[k]:g} m",
+                float(d),
+            )
+    b = "controller.distance_baseline"
+    base_raw = _mapping(value.get("distance_baseline") or {}, b)
+    _check_keys(base_raw, tuple(_BASELINE_DEFAULTS), b)
+    base = {**_BASELINE_DEFAULTS, **base_raw}
+    baseline = BaselineParams(
+        k=_per_item(base["k"], l, "edge", f"{b}.k", positive=True),
+        kw=_per_item(base["kw"], n, "robot", f"{b}.kw", positive=True),
+    )
+    return ControllerConfig(law, params, baseline)
+
+
+def _reference_velocity(value: Any) -> tuple[Expression, Expression]:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise ConfigError("reference_velocity", "expected [vx, vy]: two numbers or expressions in t", value)
+    out = []
+    for k, item in enumerate(value):
+        try:
+            out.append(parse_expression(item))
+        except ExpressionError as exc:
+            raise ConfigError(f"reference_velocity[{k}]", str(exc)) from None
+    return out[0], out[1]
+
+
+def _runtime(value: Any) -> RuntimeConfig:
+    value = _mapping(value if value is not None else {}, "runtime")
+    _check_keys(value, ("listen", "startup_timeout_s", "on_agent_loss"), "runtime")
+    listen = value.get("listen", [])
+    if isinstance(listen, str):
+        listen = [listen]
+    if not isinstance(listen, list) or not all(isinstance(x, str) and "/" in x for x in listen):
+        raise ConfigError("runtime.listen", "expected Zenoh endpoints such as tcp/127.0.0.1:7447", listen)
+    policy = value.get("on_agent_loss", "stop")
+    if policy not in AGENT_LOSS_POLICIES:
+        raise ConfigError("runtime.on_agent_loss", f"expected one of {', '.join(AGENT_LOSS_POLICIES)}", policy)
+    timeout = _number(value.get("startup_timeout_s", 20.0), "runtime.startup_timeout_s", positive=True)
+    return RuntimeConfig(tuple(listen), timeout, policy)
+
+
+def _check_assumption_1(robots, formation: FormationSpec, ppc: PPCParams) -> None:
+    """Assumption 1 (i): every initial distance lies in (safe distance, sensing range)."""
+    positions = np.array([r.pose[:2] for r in robots])
+    rel = positions[formation.edges[:, 0]] - positions[formation.edges[:, 1]]
+    d0 = np.hypot(rel[:, 0], rel[:, 1])
+    for k, d in enumerate(d0):
+        i, j = formation.edges_ids[k]
+        if not ppc.safe_distance[k] < d < ppc.sensing_range[k]:
+            raise ConfigError(
+                "robots",
+                f"Assumption 1: initial distance of robots {i} and {j} is {d:.4g} m, outside "
+                f"(safe distance {ppc.safe_distance[k]:g}, sensing range {ppc.sensing_range[k]:g})",
+            )
+
+
+def parse_config(raw: Any, source_text: str = "", source_path: str = "") -> FleetConfig:
+    """Validate a loaded YAML mapping into a :class:`FleetConfig`."""
+    if raw is None:
+        raise ConfigError("(file)", "the configuration is empty")
+    raw = _mapping(raw, "(file)")
+    _check_keys(raw, _TOP_KEYS, "", required=("robots", "formation"))
+    name = _string(raw.get("name", "fleet"), "name")
+    if not _ID_PATTERN.match(name):
+        raise ConfigError("name", "use letters, digits, '-' and '_' only (it names files)", name)
+    fleet_id = _string(raw.get("fleet_id", name), "fleet_id")
+    if not _ID_PATTERN.match(fleet_id):
+        raise ConfigError("fleet_id", "use letters, digits, '-' and '_' only (it is a Zenoh key chunk)", fleet_id)
+    duration = _number(raw.get("duration_s", 65.0), "duration_s", positive=True)
+    rate = _number(raw.get("rate_hz", 10.0), "rate_hz", positive=True)
+    if rate > 1000:
+        raise ConfigError("rate_hz", "expected at most 1000 Hz", rate)
+    robots = _robots(raw["robots"])
+    robot_model = FirmwareParams.from_config(raw.get("robot_model", "amigobot"), "robot_model")
+    formation = _formation(raw["formation"], robots)
+    reference = _reference_velocity(raw.get("reference_velocity", [0.0, 0.0]))
+    controller = _controller(raw.get("controller"), len(robots), formation)
+    _check_assumption_1(robots, formation, controller.fixed_time_ppc)
+    network = NetworkParams.from_config(raw.get("network"), "network")
+    logging_raw = _mapping(raw.get("logging") or {}, "logging")
+    _check_keys(logging_raw, ("mcap",), "logging")
+    mcap = _string(logging_raw.get("mcap", "logs/{name}-{stamp}.mcap"), "logging.mcap")
+    zenoh = _mapping(raw.get("zenoh") or {}, "zenoh")
+    config = FleetConfig(
+        name=name,
+        fleet_id=fleet_id,
+        duration_s=duration,
+        rate_hz=rate,
+        robots=robots,
+        robot_model=robot_model,
+        formation=formation,
+        reference_velocity=reference,
+        controller=controller,
+        network=network,
+        logging_mcap=mcap,
+        zenoh=dict(zenoh),
+        runtime=_runtime(raw.get("runtime")),
+        raw=raw,
+        source_text=source_text,
+        source_path=source_path,
+    )
+    # Assumption 1 (ii) needs the law's theta_id(0): checked where the law is built.
+    from .controller import check_initial_angles
+
+    check_initial_angles(config)
+    return config
+
+
+def load_config(path: str | Path) -> FleetConfig:
+    """Read and validate a YAML configuration file.
+
+    Raises
+    ------
+    ConfigError
+        for a missing or unreadable file, YAML syntax errors (with the line),
+        and every invalid field.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(str(path), "file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(str(path), f"cannot read: {exc}") from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown position"
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(str(path), f"YAML syntax error at {where}: {problem}") from None
+    return parse_config(raw, text, str(p))

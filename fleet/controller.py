@@ -1,0 +1,225 @@
+"""The controller object shared by every runner (continuous, virtual time, real time).
+
+:class:`FormationController` turns poses into commands with the configured law
+and the robot model's limits. :class:`ControllerCore` adds the wire: it keeps
+the newest state of every robot from raw payloads, numbers the commands, and
+encodes them. The real-time Zenoh shell and the virtual-time runner both
+drive a ControllerCore with explicit times, so they cannot differ.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import wire
+from .barriers import EdgeBounds, edge_bounds
+from .config import FleetConfig
+from .errors import ConfigError, WireError
+from .laws import DistanceBaseline, FixedTimePPC, Graph, LawOutput
+
+__all__ = [
+    "build_law",
+    "bounds_for",
+    "check_initial_angles",
+    "FormationController",
+    "ControlOutput",
+    "ControllerCore",
+    "RobotLink",
+]
+
+
+def graph_of(config: FleetConfig) -> Graph:
+    return Graph(config.n, config.formation.edges, config.formation.distances)
+
+
+def bounds_for(config: FleetConfig, initial_poses: np.ndarray) -> EdgeBounds:
+    """Edge bounds of eq. (14)/(17) fixed by the initial distance errors."""
+    ppc = config.controller.fixed_time_ppc
+    g = graph_of(config)
+    rel = g.relative_positions(initial_poses[:, :2])
+    e0 = np.hypot(rel[:, 0], rel[:, 1]) - g.d_des
+    return edge_bounds(g.d_des, e0, ppc.safe_distance, ppc.sensing_range, ppc.mu, ppc.beta(0.0))
+
+
+def build_law(config: FleetConfig, law: str | None = None, initial_poses: np.ndarray | None = None):
+    """The configured law (or `law`), with its bounds fixed from `initial_poses` (default: the config's)."""
+    name = law or config.controller.law
+    poses = config.initial_poses() if initial_poses is None else initial_poses
+    g = graph_of(config)
+    if name == "fixed_time_ppc":
+        p = config.controller.fixed_time_ppc
+        return FixedTimePPC(g, bounds_for(config, poses), p.k, p.k1w, p.k2w, p.theta_max, p.beta, p.beta_theta)
+    if name == "distance_baseline":
+        b = config.controller.distance_baseline
+        return DistanceBaseline(g, b.k, b.kw)
+    raise ConfigError("controller.law", "unknown law", name)
+
+
+def check_initial_angles(config: FleetConfig) -> None:
+    """Assumption 1 (ii): |theta_i(0) - theta_id(0)| < theta_max under the paper's law."""
+    law = build_law(config, "fixed_time_ppc")
+    out = law(0.0, config.initial_poses(), config.v0(0.0), config.v0_dot(0.0))
+    tmax = config.controller.fixed_time_ppc.theta_max
+    for k, err in enumerate(out.theta_error):
+        if not abs(err) < tmax[k]:
+            raise ConfigError(
+                f"robots[{k}].pose",
+                f"Assumption 1: initial angle error {err:.4f} rad of robot {config.robots[k].id} "
+                f"is not below theta_max {tmax[k]:.4f} rad",
+            )
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """Commands after the robot model's limits, with the law's output.
+
+    v, w : (n,) commands sent [m/s, rad/s]. saturated : (n,) bool, a limit clipped v or w.
+    law : the law's own output (unsaturated commands, errors, barriers).
+    """
+
+    t: float
+    v: np.ndarray
+    w: np.ndarray
+    saturated: np.ndarray
+    law: LawOutput
+
+
+class FormationController:
+    """Poses in, commands out: the law of the configuration, clipped to the robot's limits.
+
+    Parameters
+    ----------
+    config : the validated configuration.
+    law : law name (default: the configuration's).
+    initial_poses : (n, 3) poses at t = 0 that fix the edge bounds (default: the config's).
+    """
+
+    def __init__(self, config: FleetConfig, law: str | None = None, initial_poses: np.ndarray | None = None) -> None:
+        self.config = config
+        self.initial_poses = config.initial_poses() if initial_poses is None else np.asarray(initial_poses, float)
+        self.law = build_law(config, law, self.initial_poses)
+        self.law_name = self.law.name
+        self.bounds = bounds_for(config, self.initial_poses)
+        self.graph = graph_of(config)
+        rm = config.robot_model
+        self.v_max = rm.v_max
+        self.w_max = rm.w_max
+
+    def compute(self, t: float, poses: np.ndarray) -> ControlOutput:
+        """Commands at controller time t [s] (0 = start of the run) for poses (n, 3)."""
+        out = self.law(t, poses, self.config.v0(t), self.config.v0_dot(t))
+        v = np.clip(out.v, -self.v_max, self.v_max)
+        w = np.clip(out.w, -self.w_max, self.w_max)
+        saturated = (v != out.v) | (w != out.w)
+        return ControlOutput(t, v, w, saturated, out)
+
+    def margins(self, t: float, law_out: LawOutput) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised distances to the prescribed bounds: per edge and per robot.
+
+        Edge margin: min(1 - z/z_upper, 1 + z/z_lower) with z = eta/beta (1 at
+        the desired distance, 0 on a bound, negative beyond). Robot margin:
+        1 - |theta~| / (theta_max beta_theta(t)).
+        """
+        ppc = self.config.controller.fixed_time_ppc
+        g = self.graph
+        d = law_out.distance_errors + g.d_des
+        z = (d**2 - g.d_des**2) / ppc.beta(t)
+        edge = np.minimum(1.0 - z / self.bounds.z_upper, 1.0 + z / self.bounds.z_lower)
+        angle = 1.0 - np.abs(law_out.theta_error) / (ppc.theta_max * ppc.beta_theta(t))
+        return edge, angle
+
+
+@dataclass
+class RobotLink:
+    """What the controller knows of one robot's link: newest state and counters."""
+
+    robot_id: int
+    state: wire.State | None = None
+    received_at: float = -math.inf
+    cmd_seq: int = 0
+    states_received: int = 0
+    states_rejected: int = 0
+    states_stale: int = 0
+    commands_sent: int = 0
+
+
+class ControllerCore:
+    """The controller on the wire, with explicit time; no I/O.
+
+    ``on_state(t, robot_id, payload)`` takes a raw state payload received at t;
+    ``tick(t)`` computes and encodes one command per robot. Controller time
+    for the law is ``t - t0`` where t0 is given to :meth:`start`.
+    """
+
+    def __init__(self, config: FleetConfig, law: str | None = None) -> None:
+        self.config = config
+        self.law_name = law or config.controller.law
+        self.links = {rid: RobotLink(rid) for rid in config.robot_ids}
+        self.controller: FormationController | None = None
+        self.t0 = 0.0
+
+    # -- inputs
+    def on_state(self, t: float, robot_id: int, payload: bytes) -> bool:
+        """Accept the newest state of a robot; reject malformed or older ones (counted)."""
+        link = self.links.get(robot_id)
+        if link is None:
+            return False
+        try:
+            state = wire.decode_state(payload)
+        except WireError:
+            link.states_rejected += 1
+            return False
+        if link.state is not None and state.seq <= link.state.seq:
+            link.states_stale += 1
+            return False
+        link.state = state
+        link.received_at = t
+        link.states_received += 1
+        return True
+
+    @property
+    def has_all_states(self) -> bool:
+        return all(link.state is not None for link in self.links.values())
+
+    def poses(self) -> np.ndarray:
+        """(n, 3) newest reported poses, in config order (config pose where none yet)."""
+        out = self.config.initial_poses()
+        for k, rid in enumerate(self.config.robot_ids):
+            s = self.links[rid].state
+            if s is not None:
+                out[k] = (s.x, s.y, s.theta)
+        return out
+
+    def start(self, t0: float) -> None:
+        """Fix t = 0 of the run and the edge bounds from the newest poses."""
+        self.t0 = t0
+        self.controller = FormationController(self.config, self.law_name, self.poses())
+
+    # -- outputs
+    def tick(self, t: float) -> tuple[ControlOutput, list[tuple[int, bytes]]]:
+        """One control step at time t: the control output and one encoded command per robot."""
+        if self.controller is None:
+            self.start(t)
+        out = self.controller.compute(t - self.t0, self.poses())
+        return out, self._encode(t, out.v, out.w)
+
+    def stop_commands(self, t: float) -> list[tuple[int, bytes]]:
+        """Zero-velocity commands for every robot (end of run, faults)."""
+        zeros = np.zeros(self.config.n)
+        return self._encode(t, zeros, zeros)
+
+    def _encode(self, t: float, v: np.ndarray, w: np.ndarray) -> list[tuple[int, bytes]]:
+        messages = []
+        for k, rid in enumerate(self.config.robot_ids):
+            link = self.links[rid]
+            link.cmd_seq += 1
+            link.commands_sent += 1
+            messages.append((rid, wire.encode_command(wire.Command(link.cmd_seq, t, float(v[k]), float(w[k])))))
+        return messages
+
+    def state_ages(self, t: float) -> np.ndarray:
+        """(n,) time since each robot's newest state was received [s]."""
+        return np.array([t - self.links[rid].received_at for rid in self.config.robot_ids])

@@ -1,0 +1,338 @@
+"""Paper-style figures of a run (Figs. 2-16), drawn off-screen with matplotlib's Agg backend.
+
+Every function takes the validated configuration, the law's name and a
+:class:`~fleet.summary.Trajectory` (``t (m,)`` [s] from the start of the run,
+``poses (m, n, 3)`` [x m, y m, theta rad], world frame), and either draws into
+axes it is given or writes a PNG to a path.
+
+* :func:`trajectories`: phase-plane paths with formation snapshots (robots as
+  oriented triangles, graph edges drawn at each snapshot) -- Figs. 2 and 11.
+* :func:`distance_errors`: one panel per edge, e_ij(t) with the prescribed
+  bounds alpha-bar(t), -alpha-underline(t) of eq. (20) and the constant safety
+  bounds e-bar*, -e-underline* of eq. (14) -- Figs. 3-9 and 13-15.
+* :func:`angle_errors`: theta~_i(t) per robot with +-theta_max beta_theta(t)
+  -- Figs. 10 and 16.
+
+The prescribed bounds belong to the paper's law; for the baseline of
+reference [15] only the safety bounds are drawn (as in Figs. 3(b)-10(b)).
+Everything is vectorised over samples: the only per-sample loop is the law's
+virtual velocity for theta_id (``fleet.summary.angle_errors``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # no screen; must precede pyplot
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from .config import FleetConfig  # noqa: E402
+from .controller import bounds_for  # noqa: E402
+from .summary import Trajectory, edge_errors  # noqa: E402
+from .summary import angle_errors as _angle_errors  # noqa: E402
+
+__all__ = [
+    "trajectories",
+    "distance_errors",
+    "angle_errors",
+    "write_run_figures",
+    "write_comparison_figures",
+    "base_law",
+    "LAW_TITLES",
+    "DPI",
+]
+
+DPI = 120
+#: Panel titles per law, as the paper's captions name them.
+LAW_TITLES = {
+    "fixed_time_ppc": "Proposed fixed-time control with prescribed performance",
+    "distance_baseline": "Distance-based formation control [15]",
+}
+_SAFETY_STYLE = {"color": "0.35", "linestyle": "--", "linewidth": 1.0}
+_PRESCRIBED_STYLE = {"color": "tab:red", "linestyle": "-", "linewidth": 1.0}
+_ROBOT_SIZE = 0.08  # triangle length as a fraction of the plotted extent
+
+
+def base_law(law_name: str) -> str:
+    """The law a (possibly decorated) name runs: ``fixed_time_ppc+compensation`` -> ``fixed_time_ppc``."""
+    return law_name.split("+", 1)[0]
+
+
+def _has_prescribed_bounds(law_name: str) -> bool:
+    return base_law(law_name) == "fixed_time_ppc"
+
+
+def _law_title(law_name: str) -> str:
+    return LAW_TITLES.get(base_law(law_name), law_name) + (
+        "" if base_law(law_name) == law_name else f" ({law_name.split('+', 1)[1]})"
+    )
+
+
+def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=DPI)
+    plt.close(fig)
+    return out
+
+
+def _snapshot_indices(t: np.ndarray, snapshots: Sequence[float] | None) -> np.ndarray:
+    """Sample indices nearest to the snapshot times [s] (default: 0, T/2, T)."""
+    if snapshots is None:
+        snapshots = (t[0], 0.5 * (t[0] + t[-1]), t[-1])
+    times = np.clip(np.asarray(snapshots, float), t[0], t[-1])
+    idx = np.searchsorted(t, times)
+    idx = np.clip(idx, 0, len(t) - 1)
+    prev = np.clip(idx - 1, 0, len(t) - 1)
+    closer = np.abs(t[prev] - times) < np.abs(t[idx] - times)
+    return np.unique(np.where(closer, prev, idx))
+
+
+def _triangles(poses: np.ndarray, size: float) -> np.ndarray:
+    """(k, 3, 2) vertices of isosceles triangles pointing along each heading; poses (k, 3)."""
+    local = size * np.array([[0.6, 0.0], [-0.4, 0.35], [-0.4, -0.35]])
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (k, 2, 2)
+    return poses[:, None, :2] + np.einsum("kij,vj->kvi", rot, local)
+
+
+# ------------------------------------------------------------------ figures
+
+
+def trajectories(
+    ax_or_path: Axes | str | os.PathLike[str],
+    config: FleetConfig,
+    traj: Trajectory,
+    snapshots: Sequence[float] | None = None,
+    title: str | None = None,
+) -> Axes | Path:
+    """Phase-plane trajectories with formation snapshots (Figs. 2 and 11).
+
+    Parameters
+    ----------
+    ax_or_path : matplotlib Axes to draw into, or a PNG path to write.
+    config : the run's configuration (robot ids, formation edges).
+    traj : samples; ``traj.poses`` (m, n, 3) [x m, y m, theta rad], world frame.
+    snapshots : times [s] of the formation snapshots (default 0, T/2, T).
+    title : panel title (default "Phase plane trajectories").
+
+    Returns
+    -------
+    The axes drawn into, or the path written.
+    """
+    ax, fig = _axes(ax_or_path, (6.4, 5.2))
+    poses = traj.poses
+    xy = poses[:, :, :2]
+    colors = [f"C{k % 10}" for k in range(config.n)]
+    for k, rid in enumerate(config.robot_ids):
+        ax.plot(xy[:, k, 0], xy[:, k, 1], color=colors[k], linewidth=1.2, label=f"robot {rid}")
+    lo, hi = xy.reshape(-1, 2).min(axis=0), xy.reshape(-1, 2).max(axis=0)
+    size = _ROBOT_SIZE * max(float(np.max(hi - lo)), 0.5)
+    idx = _snapshot_indices(traj.t, snapshots)
+    edges = config.formation.edges
+    snap = poses[idx]  # (s, n, 3)
+    segments = np.stack([snap[:, edges[:, 0], :2], snap[:, edges[:, 1], :2]], axis=2).reshape(-1, 2, 2)
+    ax.add_collection(LineCollection(segments, colors="0.4", linewidths=0.9, linestyles=":", zorder=2))
+    tri = _triangles(snap.reshape(-1, 3), size)
+    face = np.tile(np.array([matplotlib.colors.to_rgba(c) for c in colors]), (len(idx), 1))
+    ax.add_collection(PolyCollection(tri, facecolors=face, edgecolors="k", linewidths=0.6, zorder=3))
+    for s in idx:
+        top = int(np.argmax(poses[s, :, 1]))
+        ax.annotate(f"t = {traj.t[s]:.3g} s", poses[s, top, :2], xytext=(0, 14),
+                    textcoords="offset points", ha="center", fontsize=8, color="0.25")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(title or "Phase plane trajectories", fontsize=10)
+    return _finish(fig, ax_or_path, ax)
+
+
+def _edge_series(config: FleetConfig, traj: Trajectory):
+    """Errors (m, l), prescribed bounds upper/lower (m, l) and the constant safety bounds (l,)."""
+    errors = edge_errors(config, traj.poses)
+    bounds = bounds_for(config, traj.poses[0])
+    beta = np.asarray(config.controller.fixed_time_ppc.beta(traj.t), float)[:, None]
+    upper = bounds.alpha_upper(beta)
+    lower = -bounds.alpha_lower(beta)
+    return errors, upper, lower, bounds.e_upper, -bounds.e_lower
+
+
+def _edge_label(config: FleetConfig, k: int) -> str:
+    i, j = config.formation.edges_ids[k]
+    return f"e{i}{j}" if i < 10 and j < 10 else f"e{i},{j}"
+
+
+def _draw_edge(ax: Axes, t, err, up, lo, safe_up, safe_lo, prescribed: bool, label: str) -> None:
+    ax.plot(t, err, color="tab:blue", linewidth=1.2, label=label)
+    if prescribed:
+        ax.plot(t, up, **_PRESCRIBED_STYLE, label="prescribed bounds (20)")
+        ax.plot(t, lo, **_PRESCRIBED_STYLE)
+    ax.axhline(safe_up, **_SAFETY_STYLE, label="safety bounds (14)")
+    ax.axhline(safe_lo, **_SAFETY_STYLE)
+    ax.axhline(0.0, color="0.75", linewidth=0.6)
+    ax.set_xlim(t[0], t[-1])
+    ax.set_ylabel(f"{label} [m]")
+    ax.grid(True, alpha=0.3)
+
+
+def distance_errors(
+    axes_or_path: Sequence[Axes] | str | os.PathLike[str],
+    config: FleetConfig,
+    law_name: str,
+    traj: Trajectory,
+) -> Sequence[Axes] | Path:
+    """One panel per edge: e_ij(t) with the bounds of eqs. (20) and (14) (Figs. 3-9, 13-15).
+
+    Parameters
+    ----------
+    axes_or_path : l axes (one per edge, config order), or a PNG path to write.
+    config : the run's configuration.
+    law_name : the law that ran; prescribed bounds are drawn for ``fixed_time_ppc`` only.
+    traj : samples, ``t (m,)`` [s], ``poses (m, n, 3)``.
+    """
+    errors, up, lo, safe_up, safe_lo = _edge_series(config, traj)
+    l = errors.shape[1]
+    if isinstance(axes_or_path, (str, os.PathLike)):
+        ncols = 1 if l <= 3 else 2
+        nrows = -(-l // ncols)
+        fig, grid = plt.subplots(nrows, ncols, figsize=(6.4 * ncols, 2.2 * nrows + 0.6),
+                                 sharex=True, squeeze=False, constrained_layout=True)
+        axes = list(grid.ravel())
+        for ax in axes[l:]:
+            ax.set_visible(False)
+        fig.suptitle(f"Distance errors: {_law_title(law_name)}", fontsize=10)
+    else:
+        fig, axes, ncols = None, list(axes_or_path), 1
+        if len(axes) != l:
+            raise ValueError(f"need {l} axes (one per edge), got {len(axes)}")
+    prescribed = _has_prescribed_bounds(law_name)
+    for k in range(l):
+        _draw_edge(axes[k], traj.t, errors[:, k], up[:, k], lo[:, k], safe_up[k], safe_lo[k],
+                   prescribed, _edge_label(config, k))
+    axes[0].legend(fontsize=7, loc="upper right")
+    last_row = l - (ncols if fig is not None else 1)
+    for ax in axes[max(last_row, 0):l]:
+        ax.set_xlabel("t [s]")
+    if fig is not None:
+        return _save(fig, axes_or_path)
+    return axes
+
+
+def angle_errors(
+    ax_or_path: Axes | str | os.PathLike[str],
+    config: FleetConfig,
+    law_name: str,
+    traj: Trajectory,
+    title: str | None = None,
+) -> Axes | Path:
+    """theta~_i(t) = theta_i - theta_id per robot with bounds +-theta_max beta_theta(t) (Figs. 10, 16).
+
+    theta_id comes from the law's virtual velocity (eq. 26 or eq. 60), so the
+    two laws start from different angle errors, as the paper notes.
+    """
+    ax, fig = _axes(ax_or_path, (6.4, 3.6))
+    err = _angle_errors(config, base_law(law_name), traj.t, traj.poses)
+    for k, rid in enumerate(config.robot_ids):
+        ax.plot(traj.t, err[:, k], color=f"C{k % 10}", linewidth=1.2, label=f"robot {rid}")
+    if _has_prescribed_bounds(law_name):
+        ppc = config.controller.fixed_time_ppc
+        bth = np.asarray(ppc.beta_theta(traj.t), float)
+        tmax = np.asarray(ppc.theta_max, float)
+        if np.allclose(tmax, tmax[0]):
+            tmax = tmax[:1]
+        for m in tmax:
+            ax.plot(traj.t, m * bth, **_PRESCRIBED_STYLE)
+            ax.plot(traj.t, -m * bth, **_PRESCRIBED_STYLE)
+        ax.lines[-1].set_label("bounds ±θmax βθ(t)")
+    ax.axhline(0.0, color="0.75", linewidth=0.6)
+    ax.set_xlim(traj.t[0], traj.t[-1])
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("θ̃ᵢ [rad]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title(title or f"Angle errors: {_law_title(law_name)}", fontsize=10)
+    return _finish(fig, ax_or_path, ax)
+
+
+def _axes(ax_or_path, figsize) -> tuple[Axes, Figure | None]:
+    if isinstance(ax_or_path, Axes):
+        return ax_or_path, None
+    fig, ax = plt.subplots(figsize=figsize, constrained_layout=True)
+    return ax, fig
+
+
+def _finish(fig: Figure | None, ax_or_path, ax: Axes):
+    if fig is None:
+        return ax
+    return _save(fig, ax_or_path)
+
+
+# ------------------------------------------------------------------ sets of figures
+
+
+def write_run_figures(out_dir: str | os.PathLike[str], config: FleetConfig, law_name: str,
+                      traj: Trajectory) -> list[Path]:
+    """Write ``trajectories.png``, ``distance_errors.png`` and ``angle_errors.png`` into out_dir."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return [
+        trajectories(out / "trajectories.png", config, traj,
+                     title=f"Phase plane trajectories: {_law_title(law_name)}"),
+        distance_errors(out / "distance_errors.png", config, law_name, traj),
+        angle_errors(out / "angle_errors.png", config, law_name, traj),
+    ]
+
+
+def write_comparison_figures(out_dir: str | os.PathLike[str], config: FleetConfig,
+                             runs: Mapping[str, Trajectory]) -> list[Path]:
+    """The paper's (a)/(b) panels side by side, one column per law.
+
+    Writes ``comparison_distance_errors.png`` (one row per edge: Figs. 3-9),
+    ``comparison_angle_errors.png`` (Fig. 10) and one ``trajectories_{law}.png``
+    per law (Fig. 2). ``runs`` maps law names to trajectories, in column order.
+    """
+    if not runs:
+        raise ValueError("no runs to compare")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(runs)
+    ncols, l = len(names), len(config.formation.edges_ids)
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    written = []
+
+    fig, grid = plt.subplots(l, ncols, figsize=(5.6 * ncols, 2.0 * l + 0.8), sharex="col",
+                             squeeze=False, constrained_layout=True)
+    for c, name in enumerate(names):
+        distance_errors(list(grid[:, c]), config, name, runs[name])
+        grid[0, c].set_title(f"({letters[c]}) {_law_title(name)}", fontsize=9)
+    # the same y range per edge in every column, so the panels compare at a glance
+    for r in range(l):
+        lo = min(ax.get_ylim()[0] for ax in grid[r])
+        hi = max(ax.get_ylim()[1] for ax in grid[r])
+        for ax in grid[r]:
+            ax.set_ylim(lo, hi)
+    fig.suptitle("Profiles of distance errors", fontsize=10)
+    written.append(_save(fig, out / "comparison_distance_errors.png"))
+
+    fig, row = plt.subplots(1, ncols, figsize=(5.6 * ncols, 3.6), squeeze=False, constrained_layout=True)
+    for c, name in enumerate(names):
+        angle_errors(row[0, c], config, name, runs[name], title=f"({letters[c]}) {_law_title(name)}")
+    fig.suptitle("Profiles of angle errors", fontsize=10)
+    written.append(_save(fig, out / "comparison_angle_errors.png"))
+
+    for name in names:
+        written.append(trajectories(out / f"trajectories_{name}.png", config, runs[name],
+                                    title=f"Phase plane trajectories: {_law_title(name)}"))
+    return written

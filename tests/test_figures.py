@@ -1,0 +1,90 @@
+"""fleet.figures: every figure is written as a valid, non-empty PNG, quickly."""
+
+from __future__ import annotations
+
+import time
+
+import matplotlib
+import numpy as np
+import pytest
+
+from fleet import figures
+from fleet.config import parse_config
+from fleet.summary import Trajectory
+
+from conftest import lab_raw
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def config():
+    return parse_config(lab_raw())
+
+
+def synthetic(config, m: int = 400, duration: float = 20.0) -> Trajectory:
+    """The lab's initial poses translated along v0 and shrunk towards their centroid."""
+    t = np.linspace(0.0, duration, m)
+    p0 = config.initial_poses()
+    centre = p0[:, :2].mean(axis=0)
+    shrink = 1.0 - 0.1 * (1.0 - np.exp(-0.2 * t))
+    poses = np.repeat(p0[None], m, axis=0)
+    poses[:, :, :2] = centre + (p0[None, :, :2] - centre) * shrink[:, None, None]
+    poses[:, :, 0] += (0.1 * t)[:, None]
+    poses[:, :, 1] += np.sin(0.1 * t)[:, None]
+    poses[:, :, 2] = np.arctan2(0.1 * np.cos(0.1 * t), 0.1)[:, None]
+    return Trajectory(t, poses)
+
+
+def assert_png(path):
+    data = path.read_bytes()
+    assert len(data) > 1000
+    assert data[:8] == PNG_SIGNATURE
+
+
+def test_backend_is_agg():
+    assert matplotlib.get_backend().lower() == "agg"
+
+
+@pytest.mark.parametrize("law", ["fixed_time_ppc", "distance_baseline", "fixed_time_ppc+compensation"])
+def test_run_figures(tmp_path, config, law):
+    paths = figures.write_run_figures(tmp_path, config, law, synthetic(config))
+    assert [p.name for p in paths] == ["trajectories.png", "distance_errors.png", "angle_errors.png"]
+    for p in paths:
+        assert_png(p)
+
+
+def test_comparison_figures(tmp_path, config):
+    traj = synthetic(config)
+    paths = figures.write_comparison_figures(tmp_path, config, {"fixed_time_ppc": traj, "distance_baseline": traj})
+    names = {p.name for p in paths}
+    assert {"comparison_distance_errors.png", "comparison_angle_errors.png",
+            "trajectories_fixed_time_ppc.png", "trajectories_distance_baseline.png"} <= names
+    for p in paths:
+        assert_png(p)
+
+
+def test_draw_into_given_axes(config):
+    import matplotlib.pyplot as plt
+
+    traj = synthetic(config, m=50)
+    fig, axes = plt.subplots(len(config.formation.edges_ids) + 2, 1)
+    assert figures.distance_errors(list(axes[:-2]), config, "fixed_time_ppc", traj) is not None
+    assert figures.angle_errors(axes[-2], config, "fixed_time_ppc", traj) is axes[-2]
+    assert figures.trajectories(axes[-1], config, traj, snapshots=(0.0, 5.0)) is axes[-1]
+    with pytest.raises(ValueError, match="one per edge"):
+        figures.distance_errors(list(axes[:1]), config, "fixed_time_ppc", traj)
+    plt.close(fig)
+
+
+def test_snapshot_indices_nearest():
+    t = np.linspace(0.0, 10.0, 101)
+    idx = figures._snapshot_indices(t, (0.0, 4.96, 100.0))
+    np.testing.assert_array_equal(idx, [0, 50, 100])
+
+
+def test_ten_thousand_samples_are_fast(tmp_path, config):
+    traj = synthetic(config, m=10_000, duration=65.0)
+    start = time.perf_counter()
+    figures.write_run_figures(tmp_path, config, "fixed_time_ppc", traj)
+    assert time.perf_counter() - start < 6.0

@@ -27,7 +27,7 @@ import struct
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -413,13 +413,17 @@ try:  # mcap's own dependency; imported only for its error type
 except ImportError:  # pragma: no cover
     _ZstdError = RuntimeError
 
+# Records between two progress callbacks of read_messages.
+_PROGRESS_EVERY = 4096
+
 # Errors that mean "the file ends here" when reading a truncated or damaged file
 # (lz4 raises RuntimeError on a cut frame).
 _TRUNCATION_ERRORS = (McapError, EOFError, struct.error, ValueError, KeyError,
                       _ZstdError, RuntimeError, UnicodeDecodeError)
 
 
-def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = None) -> LogContents:
+def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = None,
+                  progress: Callable[[int], None] | None = None) -> LogContents:
     """Read every record of an MCAP file sequentially, tolerating a truncated end.
 
     Uses the stream reader (no index, no summary), so a file whose writer was killed is read up
@@ -430,6 +434,9 @@ def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = N
     path : path
     topics : iterable of str, optional
         Keep only these topics' messages (channels, attachments and metadata are always read).
+    progress : callable, optional
+        Called with the number of bytes read so far, every few thousand records and at the end
+        (for progress bars on long reads).
 
     Raises
     ------
@@ -443,7 +450,9 @@ def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = N
     footer_seen = False
     with open(path, "rb") as f:
         try:
-            for record in StreamReader(f, record_size_limit=1 << 31).records:
+            for n_records, record in enumerate(StreamReader(f, record_size_limit=1 << 31).records):
+                if progress is not None and n_records % _PROGRESS_EVERY == 0:
+                    progress(f.tell())
                 if isinstance(record, Message):
                     ch = by_id.get(record.channel_id)
                     if ch is None:
@@ -476,6 +485,8 @@ def read_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = N
             kind = type(exc)
             name = kind.__name__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__name__}"
             out.error = f"reading stopped at a damaged or incomplete record ({name}: {exc})"
+        if progress is not None:
+            progress(f.tell())
     out.truncated = not footer_seen
     if out.truncated and out.error is None:
         out.error = "no footer"

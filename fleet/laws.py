@@ -54,13 +54,33 @@ class Graph:
     edges: np.ndarray
     d_des: np.ndarray
 
+    def __post_init__(self) -> None:
+        # Oriented incidence matrix D (l, n): +1 at i, -1 at j of each edge, so that
+        # p_ij = D p and the per-robot sums of eq. (26) are D^T x. One matrix product
+        # replaces fancy indexing and bincounts; dense while small, sparse beyond.
+        l = self.edges.shape[0]
+        rows = np.repeat(np.arange(l), 2)
+        cols = self.edges.reshape(-1)
+        vals = np.tile([1.0, -1.0], l)
+        if l * self.n <= 200_000:
+            d = np.zeros((l, self.n))
+            d[rows, cols] = vals
+            dt = np.ascontiguousarray(d.T)
+        else:
+            from scipy.sparse import csr_matrix
+
+            d = csr_matrix((vals, (rows, cols)), shape=(l, self.n))
+            dt = d.T.tocsr()
+        object.__setattr__(self, "_incidence", d)
+        object.__setattr__(self, "_incidence_t", dt)
+
     @property
     def l(self) -> int:
         return int(self.edges.shape[0])
 
     def relative_positions(self, positions: np.ndarray) -> np.ndarray:
         """p_ij = p_i - p_j of eq. (5), shape (l, 2)."""
-        return positions[self.edges[:, 0]] - positions[self.edges[:, 1]]
+        return self._incidence @ positions
 
     def scatter(self, per_edge: np.ndarray) -> np.ndarray:
         """sum over j in N_i of per_edge terms oriented from i to j.
@@ -68,11 +88,7 @@ class Graph:
         ``per_edge`` (l, 2) holds the term of p_ij for robot i; robot j gets its
         negative (p_ji = -p_ij). Returns (n, 2).
         """
-        i, j = self.edges[:, 0], self.edges[:, 1]
-        out = np.empty((self.n, 2))
-        for c in range(2):
-            out[:, c] = np.bincount(i, per_edge[:, c], self.n) - np.bincount(j, per_edge[:, c], self.n)
-        return out
+        return self._incidence_t @ per_edge
 
 
 @dataclass(frozen=True)
@@ -115,8 +131,11 @@ def _heading_rate(u: np.ndarray, u_dot: np.ndarray) -> np.ndarray:
 
 
 def _finite(a: np.ndarray, limit: float = 1e12) -> np.ndarray:
-    """Replace NaN by 0 and clip to +-limit, so no command is ever non-finite."""
-    return np.clip(np.nan_to_num(a, nan=0.0, posinf=limit, neginf=-limit), -limit, limit)
+    """Clip to +-limit and replace NaN by 0, so no command is ever non-finite."""
+    out = np.minimum(np.maximum(a, -limit), limit)  # NaN propagates through both
+    if np.isnan(out).any():
+        out = np.where(np.isnan(out), 0.0, out)
+    return out
 
 
 class FixedTimePPC:

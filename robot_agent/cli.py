@@ -28,9 +28,8 @@ from typing import Any
 
 import zenoh
 
-from emulator.seeding import ODOMETRY, make_rng
 from fleet import wire
-from fleet.config import FleetConfig, load_config
+from fleet.config import load_config
 from fleet.errors import ConfigError, FleetError
 from fleet.transport import (
     Clock,
@@ -42,7 +41,7 @@ from fleet.transport import (
     zenoh_config_from_args,
     zenoh_error_text,
 )
-from robot_agent.core import AgentCore
+from robot_agent.core import AgentCore, build_core
 
 #: Longest wait on the sample queue [s]: bounds how late a signal or parent loss is seen.
 MAX_WAIT_S = 0.1
@@ -66,31 +65,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help="print a start line and the counters at exit on stderr")
     add_zenoh_args(parser)
     return parser
-
-
-def build_core(config: FleetConfig, robot_id: int, start_time: float) -> AgentCore:
-    """The agent logic for ``robot_id`` of ``config``, starting at ``start_time`` [s].
-
-    Raises
-    ------
-    ConfigError
-        ``robot_id`` is not in the configuration.
-    """
-    if robot_id not in config.robot_ids:
-        ids = ", ".join(str(i) for i in config.robot_ids)
-        raise ConfigError("--id", f"no robot with this id in the configuration (ids: {ids})", robot_id)
-    downlink, uplink = config.network.link_models(robot_id)
-    odom_rng = make_rng(config.network.seed, robot_id, ODOMETRY) if config.robot_model.noisy else None
-    return AgentCore(
-        fleet_id=config.fleet_id,
-        robot_id=robot_id,
-        initial_pose=config.robot(robot_id).pose,
-        firmware=config.robot_model,
-        downlink=downlink,
-        uplink=uplink,
-        start_time=start_time,
-        odom_rng=odom_rng,
-    )
 
 
 # --------------------------------------------------------------------------- stop conditions

@@ -56,10 +56,12 @@ import numpy as np
 from emulator import firmware as fw
 from emulator.firmware import FirmwareParams, FirmwareState
 from emulator.link import LinkModel
+from emulator.seeding import ODOMETRY, make_rng
 from fleet import wire
-from fleet.errors import WireError
+from fleet.config import FleetConfig
+from fleet.errors import ConfigError, WireError
 
-__all__ = ["AgentCore", "COUNTERS"]
+__all__ = ["AgentCore", "COUNTERS", "build_core"]
 
 #: Names of :attr:`AgentCore.counters`.
 COUNTERS = (
@@ -305,3 +307,28 @@ class AgentCore:
         if on_grid:
             self._report_k += 1
             self._next_report = self.start_time + self._report_k * self.params.report_period_s
+
+
+def build_core(config: FleetConfig, robot_id: int, start_time: float) -> AgentCore:
+    """The agent logic for ``robot_id`` of ``config``, starting at ``start_time`` [s].
+
+    Raises
+    ------
+    ConfigError
+        ``robot_id`` is not in the configuration.
+    """
+    if robot_id not in config.robot_ids:
+        ids = ", ".join(str(i) for i in config.robot_ids)
+        raise ConfigError("--id", f"no robot with this id in the configuration (ids: {ids})", robot_id)
+    downlink, uplink = config.network.link_models(robot_id)
+    odom_rng = make_rng(config.network.seed, robot_id, ODOMETRY) if config.robot_model.noisy else None
+    return AgentCore(
+        fleet_id=config.fleet_id,
+        robot_id=robot_id,
+        initial_pose=config.robot(robot_id).pose,
+        firmware=config.robot_model,
+        downlink=downlink,
+        uplink=uplink,
+        start_time=start_time,
+        odom_rng=odom_rng,
+    )

@@ -203,27 +203,27 @@ def distance_errors(
     traj : samples, ``t (m,)`` [s], ``poses (m, n, 3)``.
     """
     errors, up, lo, safe_up, safe_lo = _edge_series(config, traj)
-    l = errors.shape[1]
+    n_edges = errors.shape[1]
     if isinstance(axes_or_path, (str, os.PathLike)):
-        ncols = 1 if l <= 3 else 2
-        nrows = -(-l // ncols)
+        ncols = 1 if n_edges <= 3 else 2
+        nrows = -(-n_edges // ncols)
         fig, grid = plt.subplots(nrows, ncols, figsize=(6.4 * ncols, 2.2 * nrows + 0.6),
                                  sharex=True, squeeze=False, constrained_layout=True)
         axes = list(grid.ravel())
-        for ax in axes[l:]:
+        for ax in axes[n_edges:]:
             ax.set_visible(False)
         fig.suptitle(f"Distance errors: {_law_title(law_name)}", fontsize=10)
     else:
         fig, axes, ncols = None, list(axes_or_path), 1
-        if len(axes) != l:
-            raise ValueError(f"need {l} axes (one per edge), got {len(axes)}")
+        if len(axes) != n_edges:
+            raise ValueError(f"need {n_edges} axes (one per edge), got {len(axes)}")
     prescribed = _has_prescribed_bounds(law_name)
-    for k in range(l):
+    for k in range(n_edges):
         _draw_edge(axes[k], traj.t, errors[:, k], up[:, k], lo[:, k], safe_up[k], safe_lo[k],
                    prescribed, _edge_label(config, k))
     axes[0].legend(fontsize=7, loc="upper right")
-    last_row = l - (ncols if fig is not None else 1)
-    for ax in axes[max(last_row, 0):l]:
+    last_row = n_edges - (ncols if fig is not None else 1)
+    for ax in axes[max(last_row, 0):n_edges]:
         ax.set_xlabel("t [s]")
     if fig is not None:
         return _save(fig, axes_or_path)
@@ -308,17 +308,17 @@ def write_comparison_figures(out_dir: str | os.PathLike[str], config: FleetConfi
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     names = list(runs)
-    ncols, l = len(names), len(config.formation.edges_ids)
+    ncols, n_edges = len(names), len(config.formation.edges_ids)
     letters = "abcdefghijklmnopqrstuvwxyz"
     written = []
 
-    fig, grid = plt.subplots(l, ncols, figsize=(5.6 * ncols, 2.0 * l + 0.8), sharex="col",
+    fig, grid = plt.subplots(n_edges, ncols, figsize=(5.6 * ncols, 2.0 * n_edges + 0.8), sharex="col",
                              squeeze=False, constrained_layout=True)
     for c, name in enumerate(names):
         distance_errors(list(grid[:, c]), config, name, runs[name])
         grid[0, c].set_title(f"({letters[c]}) {_law_title(name)}", fontsize=9)
     # the same y range per edge in every column, so the panels compare at a glance
-    for r in range(l):
+    for r in range(n_edges):
         lo = min(ax.get_ylim()[0] for ax in grid[r])
         hi = max(ax.get_ylim()[1] for ax in grid[r])
         for ax in grid[r]:

@@ -1,0 +1,163 @@
+"""``fleet-controller``: the lab run in real time over Zenoh (shared/CONTRACTS.md section 1).
+
+::
+
+    fleet-controller --config FILE [--duration S] [--log PATH] [--law NAME] [--no-spawn]
+                     [--quiet] [--listen EP ...] [--connect EP ...] [--zenoh-config FILE]
+
+Validates everything first (configuration, flags, log path template, Zenoh settings: exit 2
+with one line naming the field, nothing started), then hands over to
+:class:`fleet.realtime.RealtimeRun`: the log is opened before any robot moves, agents are
+spawned (unless ``--no-spawn``) and waited for, the robots are driven for the duration,
+stopped, and the summary is printed on stdout as JSON and written beside the log as
+``LOG-STEM.summary.json``.
+
+Exit codes: 0 the run ended (at its duration, or early on SIGINT/SIGTERM/SIGHUP, which is a
+normal stop: robots stopped, log finished, summary of what ran); 2 bad usage or configuration;
+3 a runtime fault (an agent lost under ``runtime.on_agent_loss: stop``, agents that never came
+up, a log that cannot be written, Zenoh failing to start).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import socket
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from fleet.config import LAWS, load_config
+from fleet.errors import ConfigError
+from fleet.realtime import (
+    RealtimeRun,
+    RunOptions,
+    StopRequest,
+    agent_endpoint,
+    install_signal_handlers,
+    resolve_log_path,
+)
+from fleet.transport import add_zenoh_args, zenoh_config
+
+PROG = "fleet-controller"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (``fleet-controller: error: ...``) and exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (value > 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Drive the fleet in real time over Zenoh: spawn one robot-agent per robot, "
+                    "wait for all of them, run the formation law at rate_hz for the duration, "
+                    "stop every robot, write one MCAP log and print the summary (JSON) on stdout.",
+    )
+    parser.add_argument("--config", required=True, metavar="FILE", help="fleet configuration (YAML)")
+    parser.add_argument("--duration", type=_positive, default=None, metavar="S",
+                        help="run length [s] (default: duration_s of the configuration)")
+    parser.add_argument("--log", default=None, metavar="PATH",
+                        help="MCAP log file, or an existing directory for the configured file name "
+                             "(default: logging.mcap, e.g. logs/{name}-{stamp}.mcap)")
+    parser.add_argument("--law", default=None, metavar="NAME",
+                        help=f"control law, one of {', '.join(LAWS)} (default: controller.law)")
+    parser.add_argument("--no-spawn", action="store_true",
+                        help="do not start agents; wait for agents started elsewhere to connect")
+    parser.add_argument("--quiet", "-q", action="store_true",
+                        help="no live status line and no progress lines on stderr")
+    add_zenoh_args(parser)
+    return parser
+
+
+def _listen_endpoints(conf) -> list[str]:
+    value = json.loads(conf.get_json("listen/endpoints"))
+    if isinstance(value, dict):  # per-mode endpoints: {"peer": [...], "router": [...]}
+        return [ep for eps in value.values() for ep in (eps or [])]
+    return list(value or [])
+
+
+def prepare(args: argparse.Namespace) -> tuple:
+    """Everything validated, nothing started: (config, RunOptions). Raises ConfigError."""
+    config = load_config(args.config)
+    if args.law is not None:
+        if args.law not in LAWS:
+            raise ConfigError("--law", f"expected one of {', '.join(LAWS)}", args.law)
+        config = config.with_law(args.law)
+    duration = args.duration if args.duration is not None else config.duration_s
+    log_path = resolve_log_path(config.logging_mcap, config.name, args.log)
+    listen = list(args.listen) or list(config.runtime.listen)
+    if not listen and args.zenoh_config is None and "listen" not in config.zenoh:
+        with socket.socket() as s:  # a free loopback port for this run
+            s.bind(("127.0.0.1", 0))
+            listen = [f"tcp/127.0.0.1:{s.getsockname()[1]}"]
+    conf = zenoh_config(listen=listen, connect=args.connect, extra=config.zenoh, config_file=args.zenoh_config)
+    endpoints = _listen_endpoints(conf)
+    connect = None
+    if not args.no_spawn:
+        if not endpoints:
+            raise ConfigError("--listen", "spawned agents need an endpoint to connect to; give --listen "
+                                          "or runtime.listen")
+        connect = agent_endpoint(endpoints[0])
+    options = RunOptions(duration_s=float(duration), log_path=log_path, zenoh_conf=conf,
+                         agent_connect=connect, spawn=not args.no_spawn, law=args.law,
+                         status=not args.quiet, verbose=not args.quiet, listen=tuple(endpoints))
+    return config, options
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2, one line already printed)
+        return int(exc.code or 0)
+    try:
+        config, options = prepare(args)
+    except ConfigError as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    stop = StopRequest()
+    previous = install_signal_handlers(stop)
+    try:
+        result = RealtimeRun(config, options, stop).run()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if result.summary is not None:
+        print(json.dumps(result.summary, indent=2), flush=True)
+    if result.exit_code != 0:
+        print(f"{PROG}: {result.message}", file=sys.stderr, flush=True)
+    elif not args.quiet:
+        print(f"{PROG}: {_end_line(result)}", file=sys.stderr, flush=True)
+    return result.exit_code
+
+
+def _end_line(result) -> str:
+    s = result.summary
+    if s is None:
+        return f"{result.message or 'no run'}; log {result.log_path}"
+    broken = [k for k, v in s["violations"].items() if v]
+    late = s.get("tick_lateness_s", {})
+    p99 = late.get("p99")
+    how = "ran" if result.reason == "completed" else f"stopped by {result.reason} after"
+    return (f"{how} {s['duration_s']:.1f} s, {s['ticks']} ticks ({s['missed_ticks']} missed"
+            + (f", lateness p99 {p99 * 1e3:.2f} ms" if p99 is not None else "") + "), "
+            f"worst margin {s['worst_margin']:+.3f}, violations: {', '.join(broken) or 'none'}; "
+            f"log {result.log_path}, summary {result.summary_path}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,465 @@
+"""fleet-controller end to end: real processes, real Zenoh on loopback (multicast off).
+
+Each process test starts ``python -m fleet.cli.controller`` (which spawns its robot-agents) in a
+temporary directory, with a fresh fleet id, and reads the MCAP log it leaves. The few pure
+pieces of ``fleet.realtime`` (schedule, paths) are tested in-process at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+from mcap.reader import make_reader
+
+from fleet import wire
+from fleet.cli.controller import main
+from fleet.config import load_config
+from fleet.realtime import (
+    DIAGNOSTICS_TOPIC,
+    EVENTS_TOPIC,
+    STOP_ROUNDS,
+    SUMMARY_ATTACHMENT,
+    TickSchedule,
+    agent_endpoint,
+    resolve_log_path,
+    summary_from_log,
+    summary_path_for,
+)
+from fleet.recorder import read_messages
+
+from conftest import REPO, endpoint, free_port, unique_fleet_id, wait_until, write_config
+
+RATE = 10.0
+UP_TIMEOUT_S = 20.0  # cold interpreters import numpy, scipy and zenoh
+PERFECT = {"downlink": {"delay_ms": 0, "jitter_ms": 0, "loss": 0.0},
+           "uplink": {"delay_ms": 0, "jitter_ms": 0, "loss": 0.0}, "seed": 1}
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+class Controller:
+    """A ``fleet-controller`` subprocess with stdout/stderr in files (agents inherit stderr)."""
+
+    def __init__(self, tmp_path: Path, config: Path, *args: str, log: Path | None = None) -> None:
+        self.log = log or tmp_path / "run.mcap"
+        self.out_path = tmp_path / "controller.stdout"
+        self.err_path = tmp_path / "controller.stderr"
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+        env["PYTHONUNBUFFERED"] = "1"
+        cmd = [sys.executable, "-m", "fleet.cli.controller", "--config", str(config),
+               "--log", str(self.log), *args]
+        with open(self.out_path, "wb") as out, open(self.err_path, "wb") as err:
+            self.popen = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
+                                          env=env, cwd=tmp_path)
+        self.agent_pids: dict[int, int] = {}
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def stdout(self) -> str:
+        return self.out_path.read_text(errors="replace")
+
+    def stderr(self) -> str:
+        return self.err_path.read_text(errors="replace")
+
+    def wait_running(self, timeout: float = UP_TIMEOUT_S) -> None:
+        """Until the controller says every robot is up; remembers the agents' pids."""
+        ok = wait_until(lambda: "all robots up" in self.stderr() or self.popen.poll() is not None, timeout)
+        assert ok and self.popen.poll() is None, f"controller not running:\n{self.stderr()}"
+        self.agent_pids = agents_of(self.pid)
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            raise AssertionError(f"controller did not exit in {timeout} s:\n{self.stderr()}") from None
+
+    def summary(self) -> dict:
+        return json.loads(self.stdout())
+
+    def cleanup(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.kill()
+            self.popen.wait(5)
+        for pid in self.agent_pids.values():
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def agents_of(parent: int) -> dict[int, int]:
+    """robot id -> pid of the robot-agent children of ``parent`` (from /proc)."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(") ", 1)[1].split()[1])
+            if ppid != parent:
+                continue
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                argv = f.read().decode().split("\0")
+        except (OSError, IndexError, ValueError):
+            continue
+        if "robot_agent.cli" in argv:
+            found[int(argv[argv.index("--id") + 1])] = int(entry)
+    return found
+
+
+def gone(pid: int) -> bool:
+    """The process has exited (no longer exists, or a zombie nobody reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(") ", 1)[1].startswith("Z")
+    except FileNotFoundError:
+        return True
+
+
+@pytest.fixture
+def controller(tmp_path):
+    started: list[Controller] = []
+
+    def start(config: Path, *args: str, **kwargs) -> Controller:
+        ctl = Controller(tmp_path, config, *args, **kwargs)
+        started.append(ctl)
+        return ctl
+
+    yield start
+    for ctl in started:
+        ctl.cleanup()
+
+
+def events(contents) -> list[dict]:
+    return [m.decode() for m in contents.topic(EVENTS_TOPIC)]
+
+
+def event(contents, name: str) -> dict:
+    found = [e for e in events(contents) if e["event"] == name]
+    assert found, f"no {name!r} event in {[e['event'] for e in events(contents)]}"
+    return found[0]
+
+
+def commands(contents, fleet: str, rid: int) -> list[tuple[float, dict]]:
+    """(log time, command map) of every command recorded for robot ``rid``."""
+    return [(m.log_time_s, msgpack.unpackb(m.data)) for m in contents.topic(wire.cmd_key(fleet, rid))]
+
+
+def link_events(contents, fleet: str, rid: int) -> list[dict]:
+    return [ev for m in contents.topic(wire.link_key(fleet, rid)) for ev in msgpack.unpackb(m.data)["events"]]
+
+
+def assert_finished_mcap(path: Path) -> None:
+    """The mcap library reads the file through its summary section and index."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count > 0
+        assert summary.chunk_indexes
+        assert sum(1 for _ in reader.iter_messages()) == summary.statistics.message_count
+
+
+# --------------------------------------------------------------------------- runs to the end
+
+
+@pytest.mark.process
+def test_lab_run_perfect_link(tmp_path, controller):
+    """3 s lab run: exit 0, a finished MCAP with ~30 commands and ~30 states per robot, the
+    summary on stdout = summary.json = attachment = recomputed from the log, no violation."""
+    fleet = unique_fleet_id()
+    config_path = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=3.0)
+    config = load_config(config_path)
+    ctl = controller(config_path, "--quiet")
+    assert ctl.wait(40) == 0, ctl.stderr()
+    assert "Traceback" not in ctl.stderr() and ctl.stderr() == "", ctl.stderr()
+
+    assert_finished_mcap(ctl.log)
+    log = read_messages(ctl.log)
+    assert not log.truncated
+    assert log.metadata["fleet"]["mode"] == "realtime"
+    start, stop = event(log, "start"), event(log, "stop")
+    t0, t_end = start["t0"], stop["t_end"]
+    assert stop["reason"] == "completed" and t_end - t0 == pytest.approx(3.0, abs=1e-6)
+    rm = config.robot_model
+    for rid in config.robot_ids:
+        cmds = commands(log, fleet, rid)
+        assert abs(len(cmds) - RATE * 3.0) <= 2, len(cmds)
+        assert [c["seq"] for _, c in cmds] == list(range(1, len(cmds) + 1))
+        assert all(math.isfinite(c["v"]) and math.isfinite(c["w"]) for _, c in cmds)
+        assert all(abs(c["v"]) <= rm.v_max + 1e-12 and abs(c["w"]) <= rm.w_max + 1e-12 for _, c in cmds)
+        assert all(c["v"] == 0.0 and c["w"] == 0.0 for _, c in cmds[-STOP_ROUNDS:])
+        assert any(c["v"] != 0.0 for _, c in cmds[:-STOP_ROUNDS])
+        # command stamps on the tick grid, recorded when published
+        stamps = [c["stamp"] for _, c in cmds[:-STOP_ROUNDS]]
+        assert [round((s - t0) * RATE) for s in stamps] == list(range(len(stamps)))
+        assert all(0.0 <= t - c["stamp"] < 0.05 for t, c in cmds)
+        # states at the firmware's 10 Hz report cycle
+        states = [msgpack.unpackb(m.data) for m in log.topic(wire.state_key(fleet, rid))]
+        in_run = [s["stamp"] for s in states if t0 <= s["stamp"] <= t_end]
+        assert abs(len(in_run) - 30) <= 2, len(in_run)
+        gaps = [b - a for a, b in zip(in_run, in_run[1:])]
+        assert gaps and max(abs(g - 0.1) for g in gaps) < 0.01, gaps
+        assert states[-1]["stopped"]  # the agent stopped its robot at the end
+        assert len(log.topic(wire.truth_key(fleet, rid))) >= 30
+    diags = [m.decode() for m in log.topic(DIAGNOSTICS_TOPIC)]
+    assert [d["tick"] for d in diags] == list(range(30))
+    assert all(not any(d["edge_breach"]) and not any(d["angle_breach"]) for d in diags)
+    assert not [e for e in events(log) if e["event"] in ("barrier_breach", "fault", "agent_lost")]
+
+    summary = ctl.summary()
+    assert summary["mode"] == "realtime" and summary["name"] == config.name
+    assert summary["violations"] == {"ppc": False, "collision": False, "connectivity": False, "angle": False}
+    assert summary["ticks"] == 30 and summary["missed_ticks"] == 0
+    assert summary["duration_s"] == pytest.approx(3.0, abs=0.15)
+    assert summary["delivery_ratio"] == 1.0
+    assert json.loads(summary_path_for(ctl.log).read_text()) == summary
+    assert json.loads(log.attachments[SUMMARY_ATTACHMENT][1]) == summary
+    assert json.loads(json.dumps(summary_from_log(ctl.log))) == summary  # fleet-log can redo it
+    assert all(gone(pid) for pid in event(log, "agents_spawned")["pids"].values())
+
+
+@pytest.mark.process
+def test_downlink_loss_shows_in_log(tmp_path, controller):
+    """30 % downlink loss: about 30 % of the recorded commands are 'dropped' link events."""
+    fleet = unique_fleet_id()
+    network = {**PERFECT, "downlink": {"delay_ms": 0, "jitter_ms": 0, "loss": 0.3}, "seed": 3}
+    config_path = write_config(tmp_path, network=network, fleet_id=fleet, duration_s=3.0)
+    ctl = controller(config_path, "--quiet")
+    assert ctl.wait(40) == 0, ctl.stderr()
+    log = read_messages(ctl.log)
+    sent = dropped = delayed = 0
+    for rid in (1, 2, 3):
+        seqs = {c["seq"] for _, c in commands(log, fleet, rid)}
+        evs = link_events(log, fleet, rid)
+        lost = {e["seq"] for e in evs if e["event"] == "dropped"}
+        passed = {e["seq"] for e in evs if e["event"] == "delayed"}
+        assert not lost & passed and (lost | passed) <= seqs
+        assert len(lost | passed) >= len(seqs) - 1  # every command reached the agent's link model
+        sent += len(seqs)
+        dropped += len(lost)
+        delayed += len(passed)
+    ratio = dropped / (dropped + delayed)
+    # Binomial(~96, 0.3): sd 0.047
+    assert 0.15 <= ratio <= 0.45, ratio
+    summary = ctl.summary()
+    assert summary["delivery_ratio"] == pytest.approx(1 - ratio)
+    assert sum(r["link_events"].get("dropped", 0) for r in summary["link"].values()) == dropped
+
+
+# --------------------------------------------------------------------------- interrupted runs
+
+
+@pytest.mark.process
+def test_sigint_finishes_log_and_leaves_no_agent(tmp_path, controller):
+    fleet = unique_fleet_id()
+    config_path = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=60.0)
+    ctl = controller(config_path)
+    ctl.wait_running()
+    assert set(ctl.agent_pids) == {1, 2, 3}
+    time.sleep(1.0)
+    ctl.popen.send_signal(signal.SIGINT)
+    assert ctl.wait(10) == 0, ctl.stderr()
+    assert "Traceback" not in ctl.stderr()
+    assert wait_until(lambda: all(gone(p) for p in ctl.agent_pids.values()), 2.0)
+    assert_finished_mcap(ctl.log)
+    log = read_messages(ctl.log)
+    stop = event(log, "stop")
+    assert stop["reason"] == "SIGINT"
+    summary = ctl.summary()
+    assert summary["stopped_by"] == "SIGINT" and 0.5 < summary["duration_s"] < 3.0
+    for rid in (1, 2, 3):
+        cmds = commands(log, fleet, rid)
+        assert all(c["v"] == 0.0 and c["w"] == 0.0 for _, c in cmds[-STOP_ROUNDS:])
+        assert msgpack.unpackb(log.topic(wire.state_key(fleet, rid))[-1].data)["stopped"]
+
+
+@pytest.mark.process
+def test_agent_killed_stops_everything(tmp_path, controller):
+    """Default policy 'stop': a SIGKILLed agent is noticed within 0.5 s; all robots stopped; exit 3."""
+    fleet = unique_fleet_id()
+    config_path = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=60.0)
+    ctl = controller(config_path)
+    ctl.wait_running()
+    time.sleep(0.5)
+    os.kill(ctl.agent_pids[2], signal.SIGKILL)
+    t_kill = time.time()
+    assert ctl.wait(10) == 3, ctl.stderr()
+    last = ctl.stderr().strip().splitlines()[-1]
+    assert "robot 2" in last and "lost" in last, last
+    assert wait_until(lambda: all(gone(p) for p in ctl.agent_pids.values()), 2.0)
+    log = read_messages(ctl.log)
+    assert not log.truncated
+    lost = event(log, "agent_lost")
+    assert lost["robot"] == 2 and 0.0 <= lost["t"] - t_kill < 0.5, lost["t"] - t_kill
+    assert event(log, "stop")["reason"] == "agent_lost"
+    assert len(log.topic(wire.estop_key(fleet))) == 1
+    for rid in (1, 3):
+        after = [c for t, c in commands(log, fleet, rid) if t >= lost["t"]]
+        assert len(after) == STOP_ROUNDS and all(c["v"] == 0.0 and c["w"] == 0.0 for c in after)
+        final = msgpack.unpackb(log.topic(wire.state_key(fleet, rid))[-1].data)
+        assert final["stopped"] and final["v"] == 0.0
+
+
+@pytest.mark.process
+def test_agent_lost_continue_then_rejoins(tmp_path, controller, spawn_agent):
+    """Policy 'continue': the others keep being driven, the lost robot's edges are flagged, and
+    a new agent for it rejoins the run."""
+    fleet = unique_fleet_id()
+    port = free_port()
+    config_path = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=5.0,
+                               runtime={"on_agent_loss": "continue"})
+    ctl = controller(config_path, "--listen", endpoint(port))
+    ctl.wait_running()
+    time.sleep(0.5)
+    os.kill(ctl.agent_pids[3], signal.SIGKILL)
+    t_kill = time.time()
+    time.sleep(1.0)
+    spawn_agent(config_path, 3, connect=[endpoint(port)])
+    assert ctl.wait(30) == 0, ctl.stderr()
+    log = read_messages(ctl.log)
+    lost, rejoined = event(log, "agent_lost"), event(log, "agent_rejoined")
+    assert lost["robot"] == 3 and lost["t"] - t_kill < 0.5
+    assert rejoined["robot"] == 3 and rejoined["t"] > lost["t"]
+    assert event(log, "stop")["reason"] == "completed"
+    diags = [m.decode() for m in log.topic(DIAGNOSTICS_TOPIC)]
+    assert len(diags) == 50
+    during = [d for d in diags if lost["t"] < d["t"] < rejoined["t"]]
+    assert during and all(d["lost"] == [3] and d["stale_edges"] == [False, True, True] for d in during)
+    after = [d for d in diags if d["t"] > rejoined["t"] + 0.5]
+    assert after and all(d["lost"] == [] and d["state_ages"][2] < 0.3 for d in after)
+    for rid in (1, 2):  # never stopped: driven at every tick
+        cmds = [c for t, c in commands(log, fleet, rid)]
+        assert len(cmds) == 50 + STOP_ROUNDS
+        assert all(c["v"] != 0.0 or c["w"] != 0.0 for c in cmds[:-STOP_ROUNDS])
+    assert ctl.summary()["events"]["agent_lost"] == 1
+
+
+@pytest.mark.process
+def test_controller_sigkill_leaves_readable_log_and_agents_exit(tmp_path, controller):
+    fleet = unique_fleet_id()
+    config_path = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=60.0)
+    ctl = controller(config_path, log=tmp_path / "killed.mcap")
+    ctl.wait_running()
+    time.sleep(2.0)  # > one flush interval (1 s) of running
+    ctl.popen.kill()
+    ctl.popen.wait(5)
+    t_kill = time.monotonic()
+    assert wait_until(lambda: all(gone(p) for p in ctl.agent_pids.values()), 4.0)
+    assert time.monotonic() - t_kill < 4.0
+    log = read_messages(ctl.log)
+    assert log.truncated
+    assert len(commands(log, fleet, 1)) >= 5
+    partial = summary_from_log(log)
+    assert partial["stopped_by"] is None and partial["ticks"] >= 5
+
+
+# --------------------------------------------------------------------------- refusing to start
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.mark.process
+def test_bad_config_exits_2_with_one_line(tmp_path):
+    bad = write_config(tmp_path, "bad.yaml", rate_hz=-1)
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run([sys.executable, "-m", "fleet.cli.controller", "--config", str(bad)],
+                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=30)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "rate_hz" in lines[0], proc.stderr
+    assert proc.stdout == "" and not (tmp_path / "logs").exists()
+
+
+@pytest.mark.parametrize("args, field", [
+    ([], "--config"),
+    (["--duration", "-3"], "--duration"),
+    (["--law", "pid"], "--law"),
+    (["--frobnicate"], "--frobnicate"),
+    (["--listen", "tcp/127.0.0.1:0"], "--listen"),
+])
+def test_bad_flags_exit_2(tmp_path, capsys, args, field):
+    config = write_config(tmp_path, network=PERFECT)
+    argv = (["--config", str(config)] if args else []) + args
+    assert main(argv) == 2
+    assert field in _one_line_error(capsys)
+
+
+@pytest.mark.parametrize("text, field", [
+    ("robots: [\n", "YAML syntax error"),
+    (None, "missing.yaml"),
+    ("logging", "logging.mcap"),
+])
+def test_bad_files_exit_2(tmp_path, capsys, text, field):
+    if text == "logging":
+        path = write_config(tmp_path, logging={"mcap": "logs/{name}-{when}.mcap"})
+    elif text is None:
+        path = tmp_path / "missing.yaml"
+    else:
+        path = tmp_path / "bad.yaml"
+        path.write_text(text)
+    assert main(["--config", str(path)]) == 2
+    assert field in _one_line_error(capsys)
+
+
+@pytest.mark.process
+def test_unwritable_log_exits_3_before_anything_moves(tmp_path, controller):
+    config_path = write_config(tmp_path, network=PERFECT, fleet_id=unique_fleet_id())
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("a file where the log directory should be")
+    ctl = controller(config_path, log=blocker / "sub" / "run.mcap")
+    children: set[int] = set()
+    while ctl.popen.poll() is None:
+        children |= set(agents_of(ctl.pid).values())
+        time.sleep(0.005)
+    assert ctl.popen.returncode == 3
+    assert not children, "agents were spawned"
+    lines = ctl.stderr().strip().splitlines()
+    assert len(lines) == 1 and "cannot write log" in lines[0] and "not-a-dir" in lines[0], lines
+    assert ctl.stdout() == ""
+
+
+# --------------------------------------------------------------------------- pure pieces
+
+
+def test_tick_schedule_absolute_and_counts_missed():
+    s = TickSchedule(100.0, 10.0, 10)
+    assert s.take(100.0) == (0, 0.0)
+    k, late = s.take(100.1004)  # late, but less than one period: runs
+    assert k == 1 and late == pytest.approx(0.0004)
+    k, late = s.take(100.45)  # ticks 2 and 3 more than one period late: skipped
+    assert k == 4 and late == pytest.approx(0.05) and s.missed == 2
+    assert s.next_time == pytest.approx(100.5)  # no drift from the late ticks
+    assert s.take(101.2) is None and s.done and s.missed == 7
+    assert s.end_time == pytest.approx(101.0)
+    # a million ticks later, still on the grid
+    big = TickSchedule(1.7e9, 10.0, 10**6)
+    assert big.time_of(999_999) == 1.7e9 + 99_999.9
+
+
+def test_log_paths_and_agent_endpoint(tmp_path):
+    assert resolve_log_path("logs/{name}-{stamp}.mcap", "lab", now=0.0) == Path("logs/lab-19700101-000000.mcap")
+    assert resolve_log_path("logs/{name}.mcap", "lab", tmp_path) == tmp_path / "lab.mcap"
+    assert resolve_log_path("logs/{name}.mcap", "lab", tmp_path / "x.mcap") == tmp_path / "x.mcap"
+    assert summary_path_for("logs/run-1.mcap") == Path("logs/run-1.summary.json")
+    assert agent_endpoint("tcp/0.0.0.0:7447") == "tcp/127.0.0.1:7447"
+    assert agent_endpoint("tcp/192.168.1.10:7447#iface=wlan0") == "tcp/192.168.1.10:7447"
+    assert agent_endpoint("tcp/[::]:7447") == "tcp/[::1]:7447"

@@ -1,0 +1,112 @@
+"""``fleet-sim``: in-process runs with no network.
+
+``--mode continuous``: the paper's ideal continuous-time closed loop (no
+actuator limits, no link effects). ``--mode sampled``: the virtual-time run
+of the same controller, agent-firmware and link-emulation code as the
+real-time path, at ``rate_hz``. Writes ``DIR/summary.json`` and the paper's
+figures; with several laws (``--law fixed_time_ppc,distance_baseline``) each
+law's summary and figures go to ``DIR/<law>/``, ``DIR/summary.json`` is the
+first law's, and the comparison figures (the paper's (a)/(b) panels) go to DIR.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from .. import figures
+from ..config import LAWS, FleetConfig, load_config
+from ..continuous import run_continuous
+from ..errors import ConfigError
+from ..summary import Trajectory, json_ready, summarize
+from ..virtual import run_virtual
+from .common import OneLineParser, parse_list, positive_float, run
+
+MODES = ("continuous", "sampled")
+
+
+def build_parser() -> OneLineParser:
+    p = OneLineParser(
+        prog="fleet-sim",
+        description="Run the formation in-process (no network): the paper's ideal continuous-time loop, "
+        "or a virtual-time run of the real controller, firmware and link models.",
+    )
+    p.add_argument("--config", required=True, help="YAML configuration (see configs/)")
+    p.add_argument("--law", help=f"law or comma-separated laws to run: {', '.join(LAWS)} (default: the config's)")
+    p.add_argument("--mode", choices=MODES, default="continuous", help="continuous (ideal) or sampled (virtual time)")
+    p.add_argument("--duration", type=positive_float("--duration"), help="run length [s] (default: duration_s)")
+    p.add_argument("--out", help="output folder (default: out/{name}-{mode})")
+    p.add_argument("--no-figures", action="store_true", help="write summary.json only")
+    p.add_argument("--quiet", action="store_true", help="do not print the summary on stdout")
+    return p
+
+
+def simulate(config: FleetConfig, law: str, mode: str, duration: float | None) -> tuple[dict, Trajectory]:
+    """One run: its summary and trajectory."""
+    if mode == "continuous":
+        result = run_continuous(config, law, duration)
+        if result.status != 0:
+            raise RuntimeError(f"integration failed: {result.message}")
+        extra = {"nfev": result.nfev}
+        return summarize(config, law, mode, result.trajectory, result.compute_s, extra), result.trajectory
+    result = run_virtual(config, law, duration)
+    extra = {
+        "delivery_ratio": result.delivery_ratio,
+        "saturated_fraction": result.saturated_fraction,
+        "ticks": result.ticks,
+    }
+    return summarize(config, law, mode, result.trajectory, result.compute_s, extra), result.trajectory
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(json_ready(obj), indent=2) + "\n")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+
+    def body() -> int:
+        config = load_config(args.config)
+        laws = parse_list(args.law, str, "--law") if args.law else [config.controller.law]
+        for law in laws:
+            if law not in LAWS:
+                raise ConfigError("--law", f"expected one or more of {', '.join(LAWS)}", law)
+        out = Path(args.out or f"out/{config.name}-{args.mode}")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError("--out", f"cannot create the folder: {exc.strerror}", str(out)) from None
+        runs: dict[str, Trajectory] = {}
+        summaries = []
+        for law in laws:
+            summary, trajectory = simulate(config, law, args.mode, args.duration)
+            runs[law] = trajectory
+            summaries.append(summary)
+            folder = out if len(laws) == 1 else out / law
+            _write_json(folder / "summary.json", summary)
+            if not args.no_figures:
+                figures.write_run_figures(folder, config, law, trajectory)
+            v = summary["violations"]
+            broken = [k for k, flag in v.items() if flag] or ["none"]
+            print(
+                f"fleet-sim: {config.name} {law} {args.mode}: compute {summary['compute_s']:.3f} s, "
+                f"max |final error| {max(abs(e) for e in summary['final_error']):.2e} m, "
+                f"worst margin {summary['worst_margin']:.3f}, violations: {', '.join(broken)} -> {folder}",
+                file=sys.stderr,
+            )
+        if len(laws) > 1:
+            _write_json(out / "summary.json", summaries[0])
+            if not args.no_figures:
+                figures.write_comparison_figures(out, config, runs)
+        if not args.quiet:
+            print(json.dumps(json_ready(summaries[0] if len(laws) == 1 else {"runs": summaries}), indent=2))
+        return 0
+
+    return run("fleet-sim", body)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

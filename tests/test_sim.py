@@ -1,0 +1,126 @@
+"""Section V in continuous time, the sampled lab run, and the fleet-sim command."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fleet.config import load_config
+from fleet.continuous import run_continuous
+from fleet.summary import summarize
+from fleet.virtual import run_virtual
+
+SUMMARY_KEYS = {
+    "name", "law", "mode", "duration_s", "robots", "edges", "initial_angle_errors", "max_error",
+    "min_error", "final_error", "safety_bounds", "violations", "final_state", "settling_time_s", "compute_s",
+}
+
+
+@pytest.fixture(scope="module")
+def pentagon():
+    return load_config("configs/pentagon.yaml")
+
+
+@pytest.fixture(scope="module")
+def section_v(pentagon):
+    runs = {}
+    for law in ("fixed_time_ppc", "distance_baseline"):
+        result = run_continuous(pentagon, law)
+        assert result.status == 0
+        runs[law] = summarize(pentagon, law, "continuous", result.trajectory, result.compute_s)
+    return runs
+
+
+def test_section_v_paper_law_keeps_every_error_inside_its_bounds(section_v):
+    s = section_v["fixed_time_ppc"]
+    assert s["violations"] == {"ppc": False, "collision": False, "connectivity": False, "angle": False}
+    assert all(lo < mn and mx < up for lo, mn, mx, up in zip(
+        s["safety_bounds"]["lower"], s["min_error"], s["max_error"], s["safety_bounds"]["upper"]))
+    assert max(abs(e) for e in s["final_error"]) < 1e-3
+
+
+def test_section_v_baseline_e12_leaves_its_upper_safety_bound(section_v):
+    s = section_v["distance_baseline"]
+    k = s["edges"].index([1, 2])
+    assert s["max_error"][k] > s["safety_bounds"]["upper"][k]  # Fig. 3(b)
+    assert s["violations"]["connectivity"]
+
+
+def test_extremes_include_the_microsecond_transient(pentagon):
+    """The robots move in microseconds at the start: the integration steps resolve it."""
+    result = run_continuous(pentagon, "fixed_time_ppc", duration_s=0.01)
+    t = result.trajectory.t
+    assert np.count_nonzero(t < 1e-4) >= 10
+    # every sample stays inside the barrier's domain (the guard rejected trial steps outside it)
+    s = summarize(pentagon, "fixed_time_ppc", "continuous", result.trajectory, result.compute_s)
+    assert not s["violations"]["ppc"]
+
+
+def test_sampled_lab_run_holds_its_bounds_with_amigobot_limits():
+    config = load_config("configs/lab.yaml")
+    result = run_virtual(config)
+    s = summarize(config, "fixed_time_ppc", "sampled", result.trajectory, result.compute_s)
+    assert not any(s["violations"].values())
+    assert max(abs(e) for e in s["final_error"]) < 0.02
+    assert result.ticks == 651
+    assert 0.97 < result.delivery_ratio < 1.0  # 1% configured loss
+
+
+def test_sampled_run_is_deterministic():
+    config = load_config("configs/lab.yaml")
+    a = run_virtual(config, duration_s=5.0)
+    b = run_virtual(config, duration_s=5.0)
+    assert np.array_equal(a.trajectory.poses, b.trajectory.poses)
+    other = config.with_overrides(network={**config.raw["network"], "seed": 2})
+    c = run_virtual(other, duration_s=5.0)
+    assert not np.array_equal(a.trajectory.poses, c.trajectory.poses)
+
+
+def test_fleet_sim_writes_summary_and_figures(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "fleet.cli.sim", "--config", "configs/lab.yaml", "--mode", "sampled",
+         "--duration", "5", "--out", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["mode"] == "sampled" and summary["robots"] == [1, 2, 3]
+    assert summary["edges"] == [[1, 2], [1, 3], [2, 3]]
+    assert set(summary["violations"]) == {"ppc", "collision", "connectivity", "angle"}
+    assert len(summary["final_state"]) == 3 and all(len(p) == 3 for p in summary["final_state"])
+    assert json.loads(proc.stdout)["name"] == "lab-triangle"
+    for name in ("trajectories.png", "distance_errors.png", "angle_errors.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_fleet_sim_compares_laws_side_by_side(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "fleet.cli.sim", "--config", "configs/pentagon.yaml", "--duration", "2",
+         "--law", "fixed_time_ppc,distance_baseline", "--out", str(tmp_path), "--quiet"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    for law in ("fixed_time_ppc", "distance_baseline"):
+        assert json.loads((tmp_path / law / "summary.json").read_text())["law"] == law
+    assert (tmp_path / "comparison_distance_errors.png").exists()
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--config", "missing.yaml"], "missing.yaml: file not found"),
+        (["--config", "configs/lab.yaml", "--law", "pid"], "--law: expected"),
+        (["--config", "configs/lab.yaml", "--duration", "-1"], "--duration"),
+        (["--config", "configs/lab.yaml", "--mode", "fast"], "invalid choice"),
+    ],
+)
+def test_fleet_sim_bad_usage_exits_2_with_one_line(args, match):
+    proc = subprocess.run([sys.executable, "-m", "fleet.cli.sim", *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and match in lines[0]
+    assert "Traceback" not in proc.stderr

@@ -29,6 +29,7 @@ from robot_agent.core import AgentCore, build_core
 from . import wire
 from .config import FleetConfig
 from .controller import ControllerCore, ControlOutput
+from .errors import RuntimeFault
 from .summary import Trajectory, truth_trajectory
 
 __all__ = ["VirtualRunResult", "run_virtual"]
@@ -130,10 +131,17 @@ def run_virtual(
             deliver(rid, te)
 
     start = time.perf_counter()
-    # Start-up: wait for a state from every robot, as the real-time controller does.
+    # Start-up: wait for a state from every robot, as the real-time controller does, and give
+    # up after runtime.startup_timeout_s (virtual) seconds as it does (an uplink that loses
+    # every state would otherwise keep this loop going forever).
+    timeout = config.runtime.startup_timeout_s
     while not core.has_all_states:
         if not heap or not math.isfinite(heap[0][0]):
             raise RuntimeError("virtual run: the agents stopped producing events before every robot reported")
+        if heap[0][0] > timeout:
+            missing = [r for r in ids if core.links[r].state is None]
+            raise RuntimeFault(f"virtual run: no state from robot(s) {missing} within "
+                               f"runtime.startup_timeout_s = {timeout:g} s")
         te, rid = heapq.heappop(heap)
         if te == agents[rid].next_event_time():
             deliver(rid, te)

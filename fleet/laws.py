@@ -181,6 +181,37 @@ class FixedTimePPC:
         """u_i of eq. (26), (n, 2) [m/s]."""
         return self._edge_terms(t, positions, v0)[0]
 
+    def _angle_rate_z(self, z: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """G(z) = dz/dt of z = theta~/beta_theta under eq. (32): the fixed-time dynamics of eq. (35)."""
+        tmax = self.theta_max
+        shrink = ((tmax**2 - z**2) / tmax**2) ** 2
+        return -self.k1w * tmax**2 * s - self.k2w * shrink * np.sqrt(np.abs(s)) * np.sign(s)
+
+    # -- the closed loop in reduced coordinates (used by the continuous runner)
+    finite_time_heading = True
+
+    def heading_domain(self, t: float) -> np.ndarray:
+        """(n,) the prescribed angle bound theta_max beta_theta(t) [rad] of eq. (28)."""
+        return self.theta_max * self.beta_theta(t)
+
+    def angle_error_rate(self, t: float, theta_err: np.ndarray) -> np.ndarray:
+        """d theta~/dt under eq. (32), independent of the positions: b G(theta~/b) + theta~ b'/b."""
+        b = self.beta_theta(t)
+        z = theta_err / b
+        return b * self._angle_rate_z(z, angle_sigma(z, self.theta_max)) + theta_err * self.beta_theta.derivative(t) / b
+
+    @staticmethod
+    def position_rates(u: np.ndarray, theta_err: np.ndarray) -> np.ndarray:
+        """p_dot_i = Q(theta~_i) u_i of eq. (33): v of eq. (31) along the heading theta_id + theta~."""
+        tan = np.tan(theta_err)
+        return np.column_stack((u[:, 0] - tan * u[:, 1], tan * u[:, 0] + u[:, 1]))
+
+    def outside_domain(self, t: float, positions: np.ndarray, theta_err: np.ndarray) -> bool:
+        """Whether some edge or angle error is outside the barrier's domain."""
+        p_ij = self.graph.relative_positions(positions)
+        z = (np.einsum("ij,ij->i", p_ij, p_ij) - self.graph.d_des**2) / self.beta(t)
+        return bool(np.any(z >= self._zu) or np.any(z <= -self._zl) or np.any(np.abs(theta_err) >= self.heading_domain(t)))
+
     def _edge_terms(self, t, positions, v0):
         g = self.graph
         p_ij = g.relative_positions(positions)
@@ -232,13 +263,8 @@ class FixedTimePPC:
         u_dot = v0_dot - g.scatter(p_dot_ij * c[:, None] + p_ij * c_dot[:, None])
         theta_d_dot = _heading_rate(u, u_dot)
 
-        shrink = ((tmax**2 - z_th**2) / tmax**2) ** 2
-        w = (
-            -self.k1w * tmax**2 * b_th * s_th
-            + theta_err_in * b_th_dot / b_th
-            + theta_d_dot
-            - self.k2w * b_th * shrink * np.sqrt(np.abs(s_th)) * np.sign(s_th)
-        )  # eq. (32)
+        # eq. (32): w = b G(z) + theta~ b'/b + theta_id-dot, so that dz/dt = G(z) (eq. 35)
+        w = b_th * self._angle_rate_z(z_th, s_th) + theta_err_in * b_th_dot / b_th + theta_d_dot
         return LawOutput(
             v=_finite(v),
             w=_finite(w),
@@ -275,6 +301,23 @@ class DistanceBaseline:
         p_ij = g.relative_positions(positions)
         eta = np.einsum("ij,ij->i", p_ij, p_ij) - g.d_des**2
         return v0 - g.scatter(p_ij * (self.k * eta)[:, None])
+
+    # -- the closed loop in reduced coordinates (used by the continuous runner)
+    finite_time_heading = False
+
+    def angle_error_rate(self, t: float, theta_err: np.ndarray) -> np.ndarray:
+        """d theta~/dt = w - theta_id-dot = -kw theta~ under eq. (60)."""
+        return -self.kw * theta_err
+
+    @staticmethod
+    def position_rates(u: np.ndarray, theta_err: np.ndarray) -> np.ndarray:
+        """p_dot_i = |u| cos(theta~) [cos, sin](theta_id + theta~) = cos(theta~) R(theta~) u_i."""
+        c, s = np.cos(theta_err), np.sin(theta_err)
+        return c[:, None] * np.column_stack((c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]))
+
+    def outside_domain(self, t: float, positions: np.ndarray, theta_err: np.ndarray) -> bool:
+        """The baseline has no barrier: no state is outside its domain."""
+        return False
 
     def __call__(self, t: float, poses: np.ndarray, v0: np.ndarray, v0_dot: np.ndarray) -> LawOutput:
         g = self.graph

@@ -58,6 +58,17 @@ def test_extremes_include_the_microsecond_transient(pentagon):
     assert not s["violations"]["ppc"]
 
 
+@pytest.mark.parametrize("law", ["fixed_time_ppc", "distance_baseline"])
+def test_reduced_and_full_formulations_agree(pentagon, law):
+    """The reduced loop (p, theta~) and the full loop (x, y, theta driven by w of eq. 32) are the same
+    dynamics: this ties the chain-rule theta_id-dot and w to the angle-error ODE of eq. (35)."""
+    kw = dict(duration_s=1.0, method="DOP853", rtol=1e-8, atol=1e-10)
+    reduced = run_continuous(pentagon, law, formulation="reduced", **kw).trajectory.poses[-1]
+    full = run_continuous(pentagon, law, formulation="full", **kw).trajectory.poses[-1]
+    np.testing.assert_allclose(reduced[:, :2], full[:, :2], atol=1e-5)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (reduced[:, 2] - full[:, 2]))), 0.0, atol=1e-5)
+
+
 def test_sampled_lab_run_holds_its_bounds_with_amigobot_limits():
     config = load_config("configs/lab.yaml")
     result = run_virtual(config)

@@ -1,0 +1,103 @@
+"""Benchmark fleet-log's reading speed on a 10-minute, 3-robot run log.
+
+::
+
+    python benchmarks/bench_fleet_log.py [--duration S] [--repeats R] [--config FILE] [--keep PATH]
+
+The log is synthesised once with :func:`fleet.logsynth.synthesize_log` in the real-time
+controller's layout: per robot cmd, state, truth and link batches at 10 Hz (through the real
+agent core and emulated Wi-Fi link of ``configs/wifi-typical.yaml``'s kind), one diagnostics
+record per tick, run events, the config and summary attachments. Then, R times each:
+
+- ``read_messages``: the crash-tolerant MCAP reader alone (records -> messages);
+- ``read_log``: plus sorting by robot and parsing the JSON channels and the config;
+- ``info``: read + channel and link statistics (decodes every cmd and link batch);
+- ``summary``: read + the summary from the log (:func:`fleet.realtime.summary_from_log`);
+- ``export json`` / ``export csv``: read + re-encoding every message.
+
+Prints, per step, the median wall time over the repeats and the rate in messages per second of
+the log (messages / median time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from fleet.config import parse_config  # noqa: E402
+from fleet.logread import export_csv, export_json_mcap, info_dict, read_log  # noqa: E402
+from fleet.logsynth import synthesize_log  # noqa: E402
+from fleet.recorder import read_messages  # noqa: E402
+
+NETWORK = {"downlink": {"delay_ms": 10, "jitter_ms": 5, "loss": 0.01},
+           "uplink": {"delay_ms": 10, "jitter_ms": 5, "loss": 0.01}, "seed": 1}
+
+
+def timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration", type=float, default=600.0, help="run length of the log [s]")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--config", default=str(REPO / "configs" / "lab.yaml"))
+    parser.add_argument("--keep", help="also copy the synthesised log here")
+    args = parser.parse_args(argv)
+
+    raw = yaml.safe_load(Path(args.config).read_text())
+    raw["network"] = NETWORK
+    text = yaml.safe_dump(raw, sort_keys=False)
+    config = parse_config(yaml.safe_load(text), text)
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-log-") as tmp:
+        tmpdir = Path(tmp)
+        log_path = tmpdir / "run.mcap"
+        t_syn = timed(lambda: synthesize_log(log_path, config, duration_s=args.duration))
+        if args.keep:
+            shutil.copy(log_path, args.keep)
+        size = log_path.stat().st_size
+        n = len(read_messages(log_path).messages)
+        counts = read_log(log_path).contents.counts
+        print(f"log: {args.duration:g} s, {config.n} robots, {n} messages, {size / 1e6:.2f} MB "
+              f"(synthesised in {t_syn:.1f} s)")
+        per_kind: dict[str, int] = {}
+        for topic, c in counts.items():
+            kind = topic.rsplit("/", 1)[-1]
+            per_kind[kind] = per_kind.get(kind, 0) + c
+        print("messages by kind: " + ", ".join(f"{k} {v}" for k, v in sorted(per_kind.items())))
+
+        steps = {
+            "read_messages": lambda: read_messages(log_path),
+            "read_log": lambda: read_log(log_path),
+            "info": lambda: info_dict(read_log(log_path)),
+            "summary": lambda: read_log(log_path).summary(),
+            "export json": lambda: export_json_mcap(read_log(log_path), tmpdir / "out.mcap"),
+            "export csv": lambda: export_csv(read_log(log_path), tmpdir / "csv"),
+        }
+        results = {}
+        for name, fn in steps.items():
+            fn()  # warm-up (imports, page cache)
+            times = [timed(fn) for _ in range(args.repeats)]
+            results[name] = times
+
+    print(f"\n{'step':<16} {'median s':>10} {'min s':>9} {'max s':>9} {'messages/s':>12}   ({args.repeats} runs)")
+    for name, times in results.items():
+        med = statistics.median(times)
+        print(f"{name:<16} {med:>10.3f} {min(times):>9.3f} {max(times):>9.3f} {n / med:>12,.0f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -201,10 +201,22 @@ class ControllerCore:
     # -- outputs
     def tick(self, t: float) -> tuple[ControlOutput, list[tuple[int, bytes]]]:
         """One control step at time t: the control output and one encoded command per robot."""
+        out = self.control(t)
+        return out, self.encode(t, out)
+
+    def control(self, t: float) -> ControlOutput:
+        """The control output at time t from the newest poses (the first half of :meth:`tick`)."""
         if self.controller is None:
             self.start(t)
-        out = self.controller.compute(t - self.t0, self.poses())
-        return out, self._encode(t, out.v, out.w)
+        return self.controller.compute(t - self.t0, self.poses())
+
+    def encode(self, stamp: float, out: ControlOutput) -> list[tuple[int, bytes]]:
+        """One numbered command per robot from ``out``, stamped ``stamp`` (the send time) [s].
+
+        The real-time shell stamps after computing, so the stamp is the send time and a
+        latency measured from it is the transport's, not the law's.
+        """
+        return self._encode(stamp, out.v, out.w)
 
     def stop_commands(self, t: float) -> list[tuple[int, bytes]]:
         """Zero-velocity commands for every robot (end of run, faults)."""

@@ -108,8 +108,8 @@ class FormationSpec:
     """The formation graph in robot ids and as indices into the robot list.
 
     edges_ids : tuple of (id_i, id_j) in config order.
-    edges : (l, 2) int array of robot indices.
-    distances : (l,) desired distances [m].
+    edges : (n_edges, 2) int array of robot indices.
+    distances : (n_edges,) desired distances [m].
     desired_positions : (n, 2) one realisation of the desired shape [m].
     """
 
@@ -123,7 +123,7 @@ class FormationSpec:
 class PPCParams:
     """Parameters of the fixed-time prescribed-performance law (eqs. 19-32).
 
-    Per-edge arrays (l,): k, sensing_range [m], safe_distance [m]; per-robot (n,): k1w, k2w,
+    Per-edge arrays (n_edges,): k, sensing_range [m], safe_distance [m]; per-robot (n,): k1w, k2w,
     theta_max [rad]. mu [m]. beta and beta_theta: eq. (19).
     """
 
@@ -341,7 +341,7 @@ def _controller(value: Any, n: int, formation: FormationSpec) -> ControllerConfi
     law = value.get("law", "fixed_time_ppc")
     if law not in LAWS:
         raise ConfigError("controller.law", f"expected one of {', '.join(LAWS)}", law)
-    l = len(formation.edges_ids)
+    n_edges = len(formation.edges_ids)
     p = "controller.fixed_time_ppc"
     ppc_raw = _mapping(value.get("fixed_time_ppc") or {}, p)
     _check_keys(ppc_raw, tuple(_PPC_DEFAULTS), p)
@@ -350,17 +350,17 @@ def _controller(value: Any, n: int, formation: FormationSpec) -> ControllerConfi
     if np.any(theta_max > math.pi / 2 + 1e-12):
         raise ConfigError(f"{p}.theta_max", "must be at most pi/2 (eq. 31 is singular at pi/2)", ppc["theta_max"])
     params = PPCParams(
-        k=_per_item(ppc["k"], l, "edge", f"{p}.k", positive=True),
+        k=_per_item(ppc["k"], n_edges, "edge", f"{p}.k", positive=True),
         k1w=_per_item(ppc["k1w"], n, "robot", f"{p}.k1w", positive=True),
         k2w=_per_item(ppc["k2w"], n, "robot", f"{p}.k2w", positive=True),
-        sensing_range=_per_item(ppc["sensing_range"], l, "edge", f"{p}.sensing_range", positive=True),
-        safe_distance=_per_item(ppc["safe_distance"], l, "edge", f"{p}.safe_distance", positive=True),
+        sensing_range=_per_item(ppc["sensing_range"], n_edges, "edge", f"{p}.sensing_range", positive=True),
+        safe_distance=_per_item(ppc["safe_distance"], n_edges, "edge", f"{p}.safe_distance", positive=True),
         mu=_number(ppc["mu"], f"{p}.mu", positive=True),
         theta_max=theta_max,
         beta=_performance(ppc_raw.get("beta"), f"{p}.beta", _PPC_DEFAULTS["beta"]),
         beta_theta=_performance(ppc_raw.get("beta_theta"), f"{p}.beta_theta", _PPC_DEFAULTS["beta_theta"]),
     )
-    for k in range(l):
+    for k in range(n_edges):
         d = formation.distances[k]
         if params.safe_distance[k] >= d:
             raise ConfigError(
@@ -379,7 +379,7 @@ def _controller(value: Any, n: int, formation: FormationSpec) -> ControllerConfi
     _check_keys(base_raw, tuple(_BASELINE_DEFAULTS), b)
     base = {**_BASELINE_DEFAULTS, **base_raw}
     baseline = BaselineParams(
-        k=_per_item(base["k"], l, "edge", f"{b}.k", positive=True),
+        k=_per_item(base["k"], n_edges, "edge", f"{b}.k", positive=True),
         kw=_per_item(base["kw"], n, "robot", f"{b}.kw", positive=True),
     )
     return ControllerConfig(law, params, baseline)

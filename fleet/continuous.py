@@ -110,15 +110,18 @@ def _reduced_run(config: FleetConfig, law_name, duration, method, rtol, atol, gu
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         counters["nfev"] += 1
-        positions = y[: 2 * n].reshape(n, 2)
         err = y[2 * n :]
-        if guard and law.outside_domain(t, positions, err):
-            counters["outside"] += 1
-            return nan
-        u = law.virtual_velocity(t, positions, v0(t))
+        out = law.reduced_rates(t, y[: 2 * n].reshape(n, 2), err, v0(t))
+        if out is None:
+            if guard:
+                counters["outside"] += 1
+                return nan
+            # unguarded: evaluate at the clipped state as the full law would
+            u = law.virtual_velocity(t, y[: 2 * n].reshape(n, 2), v0(t))
+            out = law.position_rates(u, err), law.angle_error_rate(t, err)
         rates = np.empty(3 * n)
-        rates[: 2 * n] = law.position_rates(u, err).reshape(-1)
-        rates[2 * n :] = np.where(moving, law.angle_error_rate(t, err), 0.0)
+        rates[: 2 * n] = out[0].reshape(-1)
+        rates[2 * n :] = np.where(moving, out[1], 0.0)
         return rates
 
     times, states = [np.array([0.0])], [y[:, None]]

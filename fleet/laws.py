@@ -58,24 +58,24 @@ class Graph:
         # Oriented incidence matrix D (l, n): +1 at i, -1 at j of each edge, so that
         # p_ij = D p and the per-robot sums of eq. (26) are D^T x. One matrix product
         # replaces fancy indexing and bincounts; dense while small, sparse beyond.
-        l = self.edges.shape[0]
-        rows = np.repeat(np.arange(l), 2)
+        n_edges = self.edges.shape[0]
+        rows = np.repeat(np.arange(n_edges), 2)
         cols = self.edges.reshape(-1)
-        vals = np.tile([1.0, -1.0], l)
-        if l * self.n <= 200_000:
-            d = np.zeros((l, self.n))
+        vals = np.tile([1.0, -1.0], n_edges)
+        if n_edges * self.n <= 200_000:
+            d = np.zeros((n_edges, self.n))
             d[rows, cols] = vals
             dt = np.ascontiguousarray(d.T)
         else:
             from scipy.sparse import csr_matrix
 
-            d = csr_matrix((vals, (rows, cols)), shape=(l, self.n))
+            d = csr_matrix((vals, (rows, cols)), shape=(n_edges, self.n))
             dt = d.T.tocsr()
         object.__setattr__(self, "_incidence", d)
         object.__setattr__(self, "_incidence_t", dt)
 
     @property
-    def l(self) -> int:
+    def n_edges(self) -> int:
         return int(self.edges.shape[0])
 
     def relative_positions(self, positions: np.ndarray) -> np.ndarray:
@@ -166,7 +166,7 @@ class FixedTimePPC:
     ) -> None:
         self.graph = graph
         self.bounds = bounds
-        self.k = np.broadcast_to(np.asarray(k, float), (graph.l,))
+        self.k = np.broadcast_to(np.asarray(k, float), (graph.n_edges,))
         self.k1w = np.broadcast_to(np.asarray(k1w, float), (graph.n,))
         self.k2w = np.broadcast_to(np.asarray(k2w, float), (graph.n,))
         self.theta_max = np.broadcast_to(np.asarray(theta_max, float), (graph.n,))
@@ -206,11 +206,13 @@ class FixedTimePPC:
         tan = np.tan(theta_err)
         return np.column_stack((u[:, 0] - tan * u[:, 1], tan * u[:, 0] + u[:, 1]))
 
-    def outside_domain(self, t: float, positions: np.ndarray, theta_err: np.ndarray) -> bool:
-        """Whether some edge or angle error is outside the barrier's domain."""
-        p_ij = self.graph.relative_positions(positions)
-        z = (np.einsum("ij,ij->i", p_ij, p_ij) - self.graph.d_des**2) / self.beta(t)
-        return bool(np.any(z >= self._zu) or np.any(z <= -self._zl) or np.any(np.abs(theta_err) >= self.heading_domain(t)))
+    def reduced_rates(self, t: float, positions: np.ndarray, theta_err: np.ndarray, v0: np.ndarray):
+        """(p_dot (n, 2), theta~_dot (n,)) of the closed loop in reduced coordinates,
+        or None when some edge or angle error is outside the barrier's domain."""
+        u, *_, breach = self._edge_terms(t, positions, v0)
+        if breach.any() or np.any(np.abs(theta_err) >= self.heading_domain(t)):
+            return None
+        return self.position_rates(u, theta_err), self.angle_error_rate(t, theta_err)
 
     def _edge_terms(self, t, positions, v0):
         g = self.graph
@@ -293,7 +295,7 @@ class DistanceBaseline:
 
     def __init__(self, graph: Graph, k: np.ndarray, kw: np.ndarray) -> None:
         self.graph = graph
-        self.k = np.broadcast_to(np.asarray(k, float), (graph.l,))
+        self.k = np.broadcast_to(np.asarray(k, float), (graph.n_edges,))
         self.kw = np.broadcast_to(np.asarray(kw, float), (graph.n,))
 
     def virtual_velocity(self, t: float, positions: np.ndarray, v0: np.ndarray) -> np.ndarray:
@@ -315,10 +317,10 @@ class DistanceBaseline:
         c, s = np.cos(theta_err), np.sin(theta_err)
         return c[:, None] * np.column_stack((c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]))
 
-    def outside_domain(self, t: float, positions: np.ndarray, theta_err: np.ndarray) -> bool:
-        """The baseline has no barrier: no state is outside its domain."""
-        return False
-
+    def reduced_rates(self, t: float, positions: np.ndarray, theta_err: np.ndarray, v0: np.ndarray):
+        """(p_dot (n, 2), theta~_dot (n,)) of the closed loop in reduced coordinates (no barrier)."""
+        u = self.virtual_velocity(t, positions, v0)
+        return self.position_rates(u, theta_err), self.angle_error_rate(t, theta_err)
     def __call__(self, t: float, poses: np.ndarray, v0: np.ndarray, v0_dot: np.ndarray) -> LawOutput:
         g = self.graph
         positions = poses[:, :2]
@@ -336,7 +338,7 @@ class DistanceBaseline:
         u_dot = v0_dot - g.scatter(self.k[:, None] * (p_dot_ij * eta[:, None] + p_ij * eta_dot[:, None]))
         theta_d_dot = _heading_rate(u, u_dot)
         w = -self.kw * theta_err + theta_d_dot
-        nan_l = np.full(g.l, np.nan)
+        nan_l = np.full(g.n_edges, np.nan)
         return LawOutput(
             v=_finite(v),
             w=_finite(w),
@@ -347,6 +349,6 @@ class DistanceBaseline:
             distance_errors=np.sqrt(d_sq) - g.d_des,
             z=nan_l,
             sigma=nan_l,
-            edge_breach=np.zeros(g.l, bool),
+            edge_breach=np.zeros(g.n_edges, bool),
             angle_breach=np.zeros(g.n, bool),
         )

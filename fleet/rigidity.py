@@ -1,7 +1,7 @@
 """Rigid graph theory of Section II-A: edge function, rigidity matrix, and the checks
 that a formation is minimally and infinitesimally rigid and realisable in the plane.
 
-Edges are given as an ``(l, 2)`` integer array of vertex *indices* (0..n-1);
+Edges are given as an ``(n_edges, 2)`` integer array of vertex *indices* (0..n-1);
 positions as an ``(n, 2)`` array [x m, y m] in the world frame.
 """
 
@@ -23,25 +23,25 @@ __all__ = [
 
 
 def edge_function(positions: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Phi(p) of eq. (1): squared length of every edge, shape (l,)."""
+    """Phi(p) of eq. (1): squared length of every edge, shape (n_edges,)."""
     rel = positions[edges[:, 0]] - positions[edges[:, 1]]
     return np.einsum("ij,ij->i", rel, rel)
 
 
 def rigidity_matrix(positions: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """R(p) = 1/2 dPhi/dp of eq. (2), shape (l, 2n).
+    """R(p) = 1/2 dPhi/dp of eq. (2), shape (n_edges, 2n).
 
     Row k holds (p_i - p_j)^T in the columns of vertex i and its negative in
     those of vertex j.
     """
     n = positions.shape[0]
-    l = edges.shape[0]
+    n_edges = edges.shape[0]
     rel = positions[edges[:, 0]] - positions[edges[:, 1]]
-    r = np.zeros((l, n, 2))
-    rows = np.arange(l)
+    r = np.zeros((n_edges, n, 2))
+    rows = np.arange(n_edges)
     r[rows, edges[:, 0]] = rel
     r[rows, edges[:, 1]] = -rel
-    return r.reshape(l, 2 * n)
+    return r.reshape(n_edges, 2 * n)
 
 
 class RigidityProblem(ValueError):
@@ -167,7 +167,7 @@ def check_formation(
         naming the edge count, the over-braced edge and its subgraph, the
         unrealisable distances, or the rank deficiency.
     """
-    l = edges.shape[0]
+    n_edges = edges.shape[0]
     if n < 2:
         raise RigidityProblem("a formation needs at least two robots")
     redundant = laman_redundant_edge(n, edges)
@@ -179,7 +179,7 @@ def check_formation(
             edge=k,
             vertices=vertices,
         )
-    if l != 2 * n - 3:
+    if n_edges != 2 * n - 3:
         raise RigidityProblem(
             f"{l} edges for {n} robots: a minimally rigid graph in the plane has 2n-3 = {2 * n - 3}"
         )

@@ -22,7 +22,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-import numpy as np
 
 from robot_agent.core import AgentCore, build_core
 

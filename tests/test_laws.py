@@ -39,7 +39,7 @@ def v0_dot(t):
 def ppc(graph, p0, k, k1w, k2w, beta, beta_theta):
     rel = graph.relative_positions(p0[:, :2])
     e0 = np.hypot(rel[:, 0], rel[:, 1]) - graph.d_des
-    bounds = edge_bounds(graph.d_des, e0, np.full(graph.l, 0.6), np.full(graph.l, 5.0), 0.12, beta(0.0))
+    bounds = edge_bounds(graph.d_des, e0, np.full(graph.n_edges, 0.6), np.full(graph.n_edges, 5.0), 0.12, beta(0.0))
     return FixedTimePPC(graph, bounds, k, k1w, k2w, np.pi / 2, beta, beta_theta)
 
 

@@ -181,7 +181,7 @@ def check_formation(
         )
     if n_edges != 2 * n - 3:
         raise RigidityProblem(
-            f"{l} edges for {n} robots: a minimally rigid graph in the plane has 2n-3 = {2 * n - 3}"
+            f"{n_edges} edges for {n} robots: a minimally rigid graph in the plane has 2n-3 = {2 * n - 3}"
         )
     # Triangle inequality on every triangle of the graph gives a precise message
     # for the commonest unrealisable input before the general solver runs.

@@ -65,6 +65,9 @@ import msgpack
 import numpy as np
 import yaml
 import zenoh
+from rich.console import Console
+from rich.live import Live
+from rich.text import Text
 
 import fleet
 from fleet import wire
@@ -105,6 +108,12 @@ LINGER_S = 0.2
 STATUS_PERIOD_S = 0.5
 #: Longest single wait on the queue while not ticking [s] (bounds how late a signal is seen).
 MAX_WAIT_S = 0.1
+#: Guard band before a tick [s]: samples arriving this close to a tick wait until after it
+#: (their receive times are stamped in the callback anyway); the loop just sleeps to the tick.
+GUARD_S = 0.0015
+#: The log's open chunk is written right after a tick once this much time has passed [s], so
+#: compression never runs just before a tick (and a SIGKILL loses at most about this much).
+FLUSH_PERIOD_S = 1.0
 
 TAG_STATE = wire.STATE
 TAG_LINK = wire.LINK
@@ -509,18 +518,15 @@ class StatusLine:
         self.live = None
         self._next = 0.0
         if enabled:
-            from rich.console import Console
-            from rich.live import Live
-
-            self.live = Live(console=Console(stderr=True), auto_refresh=False, transient=False)
+            console = Console(stderr=True, highlight=False)
+            self.live = Live(console=console, auto_refresh=False, transient=False,
+                             redirect_stdout=False, redirect_stderr=False)
             self.live.start()
 
     def due(self, now: float) -> bool:
         return self.live is not None and now >= self._next
 
     def show(self, now: float, line: str) -> None:
-        from rich.text import Text
-
         if self.live is None:
             return
         self._next = now + STATUS_PERIOD_S
@@ -615,13 +621,14 @@ class RealtimeRun:
         self._last_margin = math.nan
         self._max_lateness = 0.0
         self._ticks = 0
+        self._next_flush = 0.0
 
     # ------------------------------------------------------------------ messages
 
     def say(self, text: str) -> None:
         if self.options.verbose:
             if self.status.live is not None:
-                self.status.live.console.print(f"fleet-controller: {text}")
+                self.status.live.console.print(f"fleet-controller: {text}", markup=False)
             else:
                 print(f"fleet-controller: {text}", file=self.err, flush=True)
 
@@ -630,7 +637,8 @@ class RealtimeRun:
     def run(self) -> RunResult:
         """Open the log, run, stop, summarise. Never raises for runtime faults (exit 3)."""
         opts = self.options
-        recorder = McapRecorder(opts.log_path, metadata=self._metadata(), config_text=self.config.source_text)
+        recorder = McapRecorder(opts.log_path, metadata=self._metadata(), config_text=self.config.source_text,
+                                flush_interval_s=None)  # flushed by the loop, between ticks
         try:
             recorder.open()
         except RuntimeFault as exc:
@@ -747,6 +755,7 @@ class RealtimeRun:
             item = self.queue.get(min(MAX_WAIT_S, deadline - now))
             if item is not None:
                 self._handle(item)
+            self._maybe_flush()
 
     def _startup_fault(self, message: str) -> RunResult:
         self.log.event(self.clock.now(), "fault", reason="startup", message=message)
@@ -756,6 +765,8 @@ class RealtimeRun:
 
     def _loop(self) -> None:
         clock = self.clock
+        self.say(f"{self.config.name}: all robots up, running {self.options.duration_s:g} s at "
+                 f"{self.config.rate_hz:g} Hz ({self.law_name}); log {self.options.log_path}")
         t0 = clock.now()
         self.t0 = t0
         self.cpu0 = time.process_time()
@@ -765,10 +776,9 @@ class RealtimeRun:
         self.log.event(t0, "start", t0=t0, law=self.law_name, rate_hz=self.config.rate_hz,
                        n_ticks=self.n_ticks, duration_s=self.options.duration_s,
                        on_agent_loss=self.config.runtime.on_agent_loss)
-        self.say(f"{self.config.name}: all robots up, running {self.options.duration_s:g} s at "
-                 f"{self.config.rate_hz:g} Hz ({self.law_name}); log {self.options.log_path}")
         get = self.queue.get
         handle = self._handle
+        sleep = time.sleep
         while not sched.done:
             if self.stop or self.fault is not None:
                 break
@@ -779,7 +789,10 @@ class RealtimeRun:
                 if taken is not None:
                     self._tick(now, *taken)
                 continue
-            item = get(min(nxt - now, MAX_WAIT_S))
+            if nxt - now <= GUARD_S:
+                sleep(nxt - now)
+                continue
+            item = get(min(nxt - now - GUARD_S, MAX_WAIT_S))
             if item is not None:
                 handle(item)
         now = clock.now()
@@ -790,15 +803,22 @@ class RealtimeRun:
 
     def _tick(self, now: float, k: int, lateness: float) -> None:
         clock = self.clock
-        out, messages = self.core.tick(now)
-        t_cmp = clock.now()
-        fs, log, f = self.fs, self.log, self.config.fleet_id
-        for rid, payload in messages:
+        core = self.core
+        out = core.control(now)  # the law at the tick time ...
+        stamp = clock.now()  # ... the commands stamped when they are sent
+        publishers = self.fs.publishers
+        sent = []
+        for rid, payload in core.encode(stamp, out):  # publish every command first ...
             sent_at = clock.now()
-            fs.publishers[rid].put(payload)
-            log.command(wire.cmd_key(f, rid), payload, sent_at, now)
+            publishers[rid].put(payload)
+            sent.append((rid, payload, sent_at))
+        os.sched_yield()  # let Zenoh's I/O threads (and, on a busy host, the agents) send first
+        log, f = self.log, self.config.fleet_id
+        for rid, payload, sent_at in sent:  # ... then record them
+            log.command(wire.cmd_key(f, rid), payload, sent_at, stamp)
         self._ticks += 1
-        self._diagnostics(now, k, lateness, t_cmp - now, out)
+        self._diagnostics(now, k, lateness, stamp - now, out)
+        self._maybe_flush()
 
     def _diagnostics(self, now: float, k: int, lateness: float, compute_s: float, out: ControlOutput) -> None:
         ctl = self.core.controller
@@ -836,6 +856,12 @@ class RealtimeRun:
         if self.status.due(now):
             self.status.show(now, self._status_text(now))
 
+    def _maybe_flush(self) -> None:
+        t = time.monotonic()
+        if t >= self._next_flush:
+            self._next_flush = t + FLUSH_PERIOD_S
+            self.log.recorder.flush()
+
     def _breach_events(self, now: float, t_run: float, edge_breach: np.ndarray, angle_breach: np.ndarray,
                        edge_margin: np.ndarray) -> None:
         new = edge_breach & ~self._edge_breach
@@ -859,14 +885,11 @@ class RealtimeRun:
 
     def _status_text(self, now: float) -> str:
         links = self.core.links
-        parts = [f"{now - self.t0:5.1f}/{self.options.duration_s:g} s",
-                 f"margin {self._last_margin:+.3f} (worst {self._worst_margin:+.3f})",
-                 f"late max {self._max_lateness * 1e3:.2f} ms, missed {self.schedule.missed}"]
-        for rid in self.ids:
-            link = links[rid]
-            flag = " LOST" if rid in self.lost else ""
-            parts.append(f"r{rid} rx {link.states_received} rej {link.states_rejected}{flag}")
-        return " | ".join(parts)
+        robots = " ".join(f"{rid}:{links[rid].states_received}/{links[rid].states_rejected}"
+                          + ("!LOST" if rid in self.lost else "") for rid in self.ids)
+        return (f"{now - self.t0:5.1f}/{self.options.duration_s:g}s  margin {self._last_margin:+.2f} "
+                f"(min {self._worst_margin:+.2f})  late max {self._max_lateness * 1e3:.1f}ms "
+                f"missed {self.schedule.missed}  states rx/rej {robots}")
 
     # ------------------------------------------------------------------ incoming samples
 
@@ -927,6 +950,7 @@ class RealtimeRun:
             item = self.queue.get(min(remaining, MAX_WAIT_S))
             if item is not None:
                 self._handle(item)
+            self._maybe_flush()
 
     # ------------------------------------------------------------------ stopping
 

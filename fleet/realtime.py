@@ -749,8 +749,9 @@ class RealtimeRun:
                     detail.append(f"no liveliness token from {', '.join(map(str, no_token))}")
                 if no_state:
                     detail.append(f"no state from {', '.join(map(str, no_state))}")
+                who = ("robot " if len(missing) == 1 else "robots ") + ", ".join(map(str, missing))
                 return self._startup_fault(
-                    f"robots {', '.join(map(str, missing))} never came up within "
+                    f"{who} never came up within "
                     f"runtime.startup_timeout_s = {timeout:g} s ({'; '.join(detail)})")
             item = self.queue.get(min(MAX_WAIT_S, deadline - now))
             if item is not None:

@@ -367,6 +367,25 @@ def test_controller_sigkill_leaves_readable_log_and_agents_exit(tmp_path, contro
     assert partial["stopped_by"] is None and partial["ticks"] >= 5
 
 
+@pytest.mark.process
+def test_no_spawn_startup_timeout_names_missing_robot(tmp_path, controller, spawn_agent):
+    """--no-spawn: agents started elsewhere connect to --listen; robot 3 never comes: exit 3 naming it."""
+    fleet = unique_fleet_id()
+    port = free_port()
+    config_path = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=3.0,
+                               runtime={"startup_timeout_s": 4.0})
+    ctl = controller(config_path, "--no-spawn", "--listen", endpoint(port))
+    agents = [spawn_agent(config_path, rid, connect=[endpoint(port)]) for rid in (1, 2)]
+    assert ctl.wait(20) == 3, ctl.stderr()
+    last = ctl.stderr().strip().splitlines()[-1]
+    assert "robot 3 never came up" in last and "no liveliness token from 3" in last, last
+    assert not agents_of(ctl.pid) and all(a.alive() for a in agents)  # not ours to stop
+    log = read_messages(ctl.log)
+    assert not log.truncated and event(log, "fault")["reason"] == "startup"
+    assert not commands(log, fleet, 1)  # nothing moved
+    assert ctl.stdout() == ""
+
+
 # --------------------------------------------------------------------------- refusing to start
 
 

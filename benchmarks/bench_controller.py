@@ -7,8 +7,9 @@
 One lab run (default 60 s) of the real ``fleet-controller`` process with its three spawned
 ``robot-agent`` processes, on loopback, with perfect (non-emulated) links so the numbers are
 the software's, not the emulated Wi-Fi's. Meanwhile this process publishes raw Zenoh
-"commands" (the same msgpack map, the same real-time QoS, three per 100 ms) to a plain
-subscriber process with the same queue-fed callback shape as the agent: the floor the
+"commands" (the same msgpack map, the same real-time QoS, one per robot every 100 ms) to three
+plain subscriber processes connected to it (the controller's fan-out: one listening session,
+one connected process per robot) with the agent's queue-fed callback shape: the floor the
 controller's latency sits on, measured in the same run under the same load.
 
 Everything is read back from the run's MCAP log afterwards:
@@ -52,13 +53,14 @@ from fleet.realtime import DIAGNOSTICS_TOPIC, EVENTS_TOPIC  # noqa: E402
 from fleet.recorder import read_messages  # noqa: E402
 from fleet.transport import declare_realtime_publisher, zenoh_config  # noqa: E402
 
-#: The raw subscriber: same SampleQueue callback and get loop as robot-agent; prints latencies.
+#: A raw subscriber (one per robot, like the agents): the same SampleQueue callback and get loop
+#: as robot-agent, connected to the benchmark's session; prints its latencies at the end.
 _RAW_SUB = r"""
 import json, sys, msgpack, zenoh
 from fleet.transport import SampleQueue, zenoh_config
-with zenoh.open(zenoh_config(listen=[sys.argv[1]])) as s:
+with zenoh.open(zenoh_config(connect=[sys.argv[1]])) as s:
     q = SampleQueue()
-    sub = s.declare_subscriber(sys.argv[2] + "/*/cmd", q.callback("cmd"))
+    sub = s.declare_subscriber(sys.argv[2] + "/cmd", q.callback("cmd"))
     token = s.liveliness().declare_token(sys.argv[2] + "/alive")
     lat = []
     while True:
@@ -96,21 +98,23 @@ def _pcts(values, scale: float = 1e3) -> tuple[float, float, float]:
 
 def run(config: Path, fleet_id: str, duration: float, out_dir: Path) -> dict:
     log_path = out_dir / "bench.mcap"
-    raw_port = free_port()
-    raw_ep = f"tcp/127.0.0.1:{raw_port}"
+    raw_ep = f"tcp/127.0.0.1:{free_port()}"
     raw_base = f"benchraw/{os.getpid()}"
-    raw_sub = subprocess.Popen([sys.executable, "-c", _RAW_SUB, raw_ep, raw_base], env=_env(), cwd=REPO,
-                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
-    ctl = subprocess.Popen([sys.executable, "-m", "fleet.cli.controller", "--config", str(config),
-                            "--duration", str(duration), "--log", str(log_path)],
-                           env=_env(), cwd=out_dir, stdin=subprocess.DEVNULL,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    with zenoh.open(zenoh_config(connect=[raw_ep])) as session:
-        pubs = [declare_realtime_publisher(session, f"{raw_base}/{rid}/cmd") for rid in (1, 2, 3)]
+    robots = (1, 2, 3)
+    with zenoh.open(zenoh_config(listen=[raw_ep])) as session:
+        raw_subs = [subprocess.Popen([sys.executable, "-c", _RAW_SUB, raw_ep, f"{raw_base}/{rid}"], env=_env(),
+                                     cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+                    for rid in robots]
+        pubs = [declare_realtime_publisher(session, f"{raw_base}/{rid}/cmd") for rid in robots]
         deadline = time.monotonic() + 30
-        while not list(session.liveliness().get(raw_base + "/alive", timeout=1.0)):
+        while len([r for r in session.liveliness().get(raw_base + "/*/alive", timeout=1.0) if r.ok]) < 3:
             if time.monotonic() > deadline:
-                raise SystemExit("bench: raw subscriber did not come up")
+                raise SystemExit("bench: raw subscribers did not come up")
+            time.sleep(0.1)
+        ctl = subprocess.Popen([sys.executable, "-m", "fleet.cli.controller", "--config", str(config),
+                                "--duration", str(duration), "--log", str(log_path)],
+                               env=_env(), cwd=out_dir, stdin=subprocess.DEVNULL,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         seq = 0
         t_next = time.time()
         while ctl.poll() is None:  # raw traffic for as long as the controller runs
@@ -124,11 +128,10 @@ def run(config: Path, fleet_id: str, duration: float, out_dir: Path) -> dict:
             t_next += 0.1
         for pub in pubs:
             pub.put(msgpack.packb({"end": True}))
-    raw_out, _ = raw_sub.communicate(timeout=10)
+        raw_lat = [x for p in raw_subs for x in json.loads(p.communicate(timeout=10)[0])]
     ctl_out, ctl_err = ctl.communicate()
     if ctl.returncode != 0:
         raise SystemExit(f"bench: fleet-controller exited {ctl.returncode}:\n{ctl_err}")
-    raw_lat = json.loads(raw_out)
 
     log = read_messages(log_path)
     diags = [m.decode() for m in log.topic(DIAGNOSTICS_TOPIC)]
@@ -192,19 +195,19 @@ def main(argv: list[str] | None = None) -> int:
 
     row("tick lateness [ms]", r["lateness"], "p99 < 1 ms")
     row("tick compute (law, limits, encode) [ms]", r["compute"])
-    row(f"controller put -> agent receive [ms] (n={r['n_lat']})", r["from_put"],
-        f"p50 <= 1.5x raw ({1.5 * r['raw'][0]:.3f})")
-    row("controller stamp -> agent receive [ms]", r["from_stamp"])
-    row(f"raw Zenoh pub -> sub, same run [ms] (n={r['n_raw']})", r["raw"])
-    print(f"\n| run | value | goal |\n|---|---:|---|")
+    row(f"controller put -> agent receive [ms] (n={r['n_lat']})", r["from_put"], "p50 <= 1.5x raw")
+    row("controller stamp -> agent receive [ms]", r["from_stamp"], "p50 <= 1.5x raw")
+    row(f"raw Zenoh pub -> 3 subscriber processes, same run [ms] (n={r['n_raw']})", r["raw"])
+    print("\n| run | value | goal |\n|---|---:|---|")
     print(f"| ticks | {r['ticks']} | {round(args.duration * raw.get('rate_hz', 10))} |")
     print(f"| missed ticks | {r['missed']} | 0 |")
     print(f"| controller CPU over the loop [% of a core] | {r['cpu_pct']:.1f} | |")
     print(f"| log size [kB] | {r['log_bytes'] / 1e3:.0f} ({r['log_bytes'] / args.duration / 1e3:.1f} kB/s, "
           f"{r['messages']} messages) | |")
     print(f"| violations | {', '.join(k for k, v in r['violations'].items() if v) or 'none'} | |")
-    ratio = r["from_put"][0] / r["raw"][0] if r["raw"][0] > 0 else float("nan")
-    print(f"\nlatency ratio controller/raw (p50): {ratio:.2f}")
+    raw50 = r["raw"][0]
+    print(f"\nlatency ratio controller/raw at p50: put -> receive {r['from_put'][0] / raw50:.2f}, "
+          f"stamp -> receive {r['from_stamp'][0] / raw50:.2f} (goal <= 1.5)")
     return 0
 
 

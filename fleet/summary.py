@@ -141,7 +141,7 @@ def truth_trajectory(
 ) -> Trajectory:
     """Align per-robot ground-truth samples (t, x, y, theta) onto one time grid.
 
-    The grid is the union of every robot's sample times in [t0, t_end];
+    The grid is t0, t_end and every robot's sample times between them;
     poses between a robot's samples are interpolated linearly (headings
     unwrapped first), and held at the ends. Times in the result are relative
     to t0.
@@ -152,12 +152,13 @@ def truth_trajectory(
         if rows.shape[0] == 0:
             raise ValueError(f"no ground truth recorded for robot {rid}")
         per_robot.append(rows)
-    grid = np.unique(np.concatenate([rows[:, 0] for rows in per_robot]))
-    grid = grid[grid >= t0 - 1e-9]
+    # The run's own start (and end) are on the grid: the summary's first sample is the
+    # pose at t = 0 that fixed the controller's bounds, not the first report after it.
+    ends = [t0] if t_end is None else [t0, t_end]
+    grid = np.unique(np.concatenate([rows[:, 0] for rows in per_robot] + [np.array(ends)]))
+    grid = grid[grid >= t0]
     if t_end is not None:
-        grid = grid[grid <= t_end + 1e-9]
-    if grid.size == 0:
-        raise ValueError("no ground-truth samples inside the run")
+        grid = grid[grid <= t_end]
     poses = np.empty((grid.size, config.n, 3))
     for k, rows in enumerate(per_robot):
         theta = np.unwrap(rows[:, 3])

@@ -23,6 +23,7 @@ from emulator.link import NetworkParams
 from .barriers import PerformanceFunction
 from .errors import ConfigError
 from .expr import Expression, ExpressionError, parse_expression
+from .generate import GENERATORS, MAX_ROBOTS, GenerateParams, build as build_generated, offsets_for
 from .rigidity import RigidityProblem, check_formation
 
 __all__ = [
@@ -111,12 +112,18 @@ class FormationSpec:
     edges : (n_edges, 2) int array of robot indices.
     distances : (n_edges,) desired distances [m].
     desired_positions : (n, 2) one realisation of the desired shape [m].
+    generated : the ``formation.generate`` parameters, None for a listed formation.
     """
 
     edges_ids: tuple[tuple[int, int], ...]
     edges: np.ndarray
     distances: np.ndarray
     desired_positions: np.ndarray
+    generated: GenerateParams | None = None
+
+    def distance_path(self, k: int) -> str:
+        """The configuration field that sets the desired distance of edge k."""
+        return "formation.spacing" if self.generated is not None else f"formation.distances[{k}]"
 
 
 @dataclass(frozen=True)
@@ -309,6 +316,117 @@ def _formation(value: Any, robots: tuple[RobotSpec, ...]) -> FormationSpec:
     return FormationSpec(tuple(edges_ids), edges, distances, check.desired_positions)
 
 
+#: Generated formations above this size skip check_formation's generic search (dense
+#: least squares and an SVD, cubic in n): a Henneberg type-1 construction in non-degenerate
+#: position is minimally and infinitesimally rigid by construction (fleet.generate).
+GENERATED_CHECK_MAX = 500
+_GENERATE_KEYS = ("generate", "n", "spacing", "seed", "perturbation", "heading_offset", "spread")
+
+
+def _generate_params(value: Mapping) -> GenerateParams:
+    """The ``formation: {generate: ...}`` block (documented in fleet.generate and the README)."""
+    _check_keys(value, _GENERATE_KEYS, "formation", required=("generate", "n", "spacing"))
+    kind = value["generate"]
+    if kind not in GENERATORS:
+        raise ConfigError("formation.generate", f"expected one of {', '.join(GENERATORS)}", kind)
+    n = value["n"]
+    if isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= MAX_ROBOTS:
+        raise ConfigError("formation.n", f"expected an integer number of robots in [2, {MAX_ROBOTS}]", n)
+    spacing = _number(value["spacing"], "formation.spacing", positive=True)
+    seed = value.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError("formation.seed", "expected a non-negative integer", seed)
+    perturbation = _number(value.get("perturbation", 0.05 * spacing), "formation.perturbation", nonnegative=True)
+    if perturbation >= 0.25 * spacing:
+        raise ConfigError("formation.perturbation", f"must be below spacing / 4 = {0.25 * spacing:g} m", perturbation)
+    offset = _number(value.get("heading_offset", 0.1), "formation.heading_offset", nonnegative=True)
+    if offset >= math.pi / 2:
+        raise ConfigError("formation.heading_offset", "must be below pi/2 (and below theta_max)", offset)
+    if "spread" in value and kind != "henneberg":
+        raise ConfigError("formation.spread", "only for generate: henneberg", value["spread"])
+    spread = _number(value.get("spread", 0.2), "formation.spread", nonnegative=True)
+    if spread > 0.3:
+        raise ConfigError("formation.spread", "expected at most 0.3", spread)
+    return GenerateParams(kind, n, spacing, seed, perturbation, offset, spread)
+
+
+def _generated_ids(value: Any, n: int) -> list[int]:
+    """Robot ids of a generated formation: 1..n, or the ``robots`` list (ids only)."""
+    if value is None:
+        return list(range(1, n + 1))
+    if not isinstance(value, list) or len(value) != n:
+        got = len(value) if isinstance(value, list) else value
+        raise ConfigError("robots", f"with formation.generate, omit robots or list exactly formation.n = {n} ids", got)
+    ids: list[int] = []
+    seen: dict[int, int] = {}
+    for k, item in enumerate(value):
+        path = f"robots[{k}]"
+        if isinstance(item, Mapping):
+            if "pose" in item:
+                raise ConfigError(f"{path}.pose", "a generated formation places every robot; give ids only")
+            _check_keys(item, ("id",), path, required=("id",))
+            rid, where = item["id"], f"{path}.id"
+        else:
+            rid, where = item, path
+        if isinstance(rid, bool) or not isinstance(rid, int) or rid <= 0:
+            raise ConfigError(where, "expected a positive integer", rid)
+        if rid in seen:
+            raise ConfigError(where, f"duplicate robot id (also robots[{seen[rid]}])", rid)
+        seen[rid] = k
+        ids.append(rid)
+    return ids
+
+
+def _robots_and_formation(raw: Mapping) -> tuple[tuple[RobotSpec, ...], FormationSpec]:
+    """The robots and the formation, listed (``robots`` + ``formation.edges``) or generated.
+
+    Generated robots start with heading 0 here; :func:`_generated_headings` sets them once the
+    law is known.
+    """
+    value = _mapping(raw["formation"], "formation")
+    if "generate" not in value:
+        if "robots" not in raw:
+            raise ConfigError("robots", "is required (unless formation.generate builds the formation)")
+        robots = _robots(raw["robots"])
+        return robots, _formation(value, robots)
+    params = _generate_params(value)
+    ids = _generated_ids(raw.get("robots"), params.n)
+    generated = build_generated(params)
+    shape = generated.shape
+    robots = tuple(RobotSpec(rid, (float(x), float(y), 0.0))
+                   for rid, (x, y) in zip(ids, generated.initial_positions.tolist()))
+    if params.n <= GENERATED_CHECK_MAX:
+        try:
+            check_formation(params.n, shape.edges, shape.distances, shape.positions, np.random.default_rng(0))
+        except RigidityProblem as problem:  # a generator bug, not a user error; named anyway
+            raise ConfigError("formation.generate", f"generated graph failed the rigidity check: {problem}") from None
+    edges_ids = tuple((ids[i], ids[j]) for i, j in shape.edges.tolist())
+    return robots, FormationSpec(edges_ids, shape.edges, shape.distances, shape.positions, params)
+
+
+def _generated_headings(config: FleetConfig) -> FleetConfig:
+    """Headings theta_i(0) = theta_id(0) + offset_i for a generated formation (Assumption 1 ii).
+
+    theta_id(0) is the direction of u_i(0) (eq. 26) under the paper's law at the generated
+    positions; it does not depend on the headings.
+    """
+    from dataclasses import replace
+
+    from .controller import build_law
+
+    params = config.formation.generated
+    tmax = config.controller.fixed_time_ppc.theta_max
+    if params.heading_offset >= float(np.min(tmax)):
+        raise ConfigError("formation.heading_offset", f"must be below theta_max ({float(np.min(tmax)):g} rad)",
+                          params.heading_offset)
+    poses = config.initial_poses()
+    u = build_law(config, "fixed_time_ppc").virtual_velocity(0.0, poses[:, :2], config.v0(0.0))
+    theta = np.arctan2(u[:, 1], u[:, 0]) + offsets_for(params)
+    theta = np.pi - np.mod(np.pi - theta, 2.0 * np.pi)  # (-pi, pi]
+    robots = tuple(RobotSpec(r.id, (r.pose[0], r.pose[1], float(th))) for r, th in zip(config.robots, theta))
+    return replace(config, robots=robots)
+
+
 def _performance(value: Any, path: str, default: Mapping[str, float]) -> PerformanceFunction:
     value = _mapping(value if value is not None else default, path)
     _check_keys(value, ("initial", "final", "rate"), path)
@@ -370,7 +488,7 @@ def _controller(value: Any, n: int, formation: FormationSpec) -> ControllerConfi
             )
         if d >= params.sensing_range[k]:
             raise ConfigError(
-                f"formation.distances[{k}]",
+                formation.distance_path(k),
                 f"desired distance must be below the sensing range {params.sensing_range[k]:g} m",
                 float(d),
             )
@@ -421,7 +539,7 @@ def _check_assumption_1(robots, formation: FormationSpec, ppc: PPCParams) -> Non
         i, j = formation.edges_ids[k]
         if not ppc.safe_distance[k] < d < ppc.sensing_range[k]:
             raise ConfigError(
-                "robots",
+                "formation.perturbation" if formation.generated is not None else "robots",
                 f"Assumption 1: initial distance of robots {i} and {j} is {d:.4g} m, outside "
                 f"(safe distance {ppc.safe_distance[k]:g}, sensing range {ppc.sensing_range[k]:g})",
             )
@@ -432,7 +550,7 @@ def parse_config(raw: Any, source_text: str = "", source_path: str = "") -> Flee
     if raw is None:
         raise ConfigError("(file)", "the configuration is empty")
     raw = _mapping(raw, "(file)")
-    _check_keys(raw, _TOP_KEYS, "", required=("robots", "formation"))
+    _check_keys(raw, _TOP_KEYS, "", required=("formation",))
     name = _string(raw.get("name", "fleet"), "name")
     if not _ID_PATTERN.match(name):
         raise ConfigError("name", "use letters, digits, '-' and '_' only (it names files)", name)
@@ -443,9 +561,8 @@ def parse_config(raw: Any, source_text: str = "", source_path: str = "") -> Flee
     rate = _number(raw.get("rate_hz", 10.0), "rate_hz", positive=True)
     if rate > 1000:
         raise ConfigError("rate_hz", "expected at most 1000 Hz", rate)
-    robots = _robots(raw["robots"])
+    robots, formation = _robots_and_formation(raw)
     robot_model = FirmwareParams.from_config(raw.get("robot_model", "amigobot"), "robot_model")
-    formation = _formation(raw["formation"], robots)
     reference = _reference_velocity(raw.get("reference_velocity", [0.0, 0.0]))
     controller = _controller(raw.get("controller"), len(robots), formation)
     _check_assumption_1(robots, formation, controller.fixed_time_ppc)
@@ -475,6 +592,8 @@ def parse_config(raw: Any, source_text: str = "", source_path: str = "") -> Flee
     # Assumption 1 (ii) needs the law's theta_id(0): checked where the law is built.
     from .controller import check_initial_angles
 
+    if formation.generated is not None:
+        config = _generated_headings(config)
     check_initial_angles(config)
     return config
 

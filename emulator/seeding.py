@@ -16,6 +16,8 @@ DOWNLINK = 0
 UPLINK = 1
 #: Stream key of a robot's odometry noise.
 ODOMETRY = 2
+#: Stream key of a robot's report-cycle phase in a virtual run (fleet-stress).
+REPORT_PHASE = 3
 
 
 def make_rng(seed: int, *keys: int) -> np.random.Generator:

@@ -19,9 +19,8 @@ from __future__ import annotations
 import heapq
 import math
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Callable
-
 
 from robot_agent.core import AgentCore, build_core
 
@@ -73,6 +72,8 @@ def run_virtual(
     record: Recorder | None = None,
     on_tick: Callable[[float, ControlOutput], None] | None = None,
     measure_delays: bool = False,
+    agent_start_s: Mapping[int, float] | None = None,
+    start_delay_s: float = 0.0,
 ) -> VirtualRunResult:
     """Run the controller against emulated agents in virtual time.
 
@@ -85,11 +86,21 @@ def run_virtual(
     on_tick : optional hook receiving each tick's time and control output.
     measure_delays : collect the downlink delay of every delivered command from the agents'
         link events (decoding every batch costs about a tenth of the run).
+    agent_start_s : per robot id, the time its agent starts [s] (default 0 for every robot), i.e.
+        the phase of its report cycle.
+    start_delay_s : how long after holding a state from every robot the controller starts its
+        schedule [s] (default 0).
+
+    With the defaults every agent reports on the same cycle and every state reaches the
+    controller exactly at a tick (after the link delay): the best case of state age. A
+    real-time run has arbitrary phases (each robot's states arrive anywhere within a tick
+    period); ``fleet-stress`` draws both from the seed to model that.
     """
     duration = config.duration_s if duration_s is None else duration_s
     fleet = config.fleet_id
     ids = config.robot_ids
-    agents: dict[int, AgentCore] = {rid: build_core(config, rid, 0.0) for rid in ids}
+    starts = dict(agent_start_s or {})
+    agents: dict[int, AgentCore] = {rid: build_core(config, rid, float(starts.get(rid, 0.0))) for rid in ids}
     core = ControllerCore(config, law)
     state_topic = {rid: wire.state_key(fleet, rid) for rid in ids}
     cmd_topic = {rid: wire.cmd_key(fleet, rid) for rid in ids}
@@ -144,7 +155,7 @@ def run_virtual(
         te, rid = heapq.heappop(heap)
         if te == agents[rid].next_event_time():
             deliver(rid, te)
-    t0 = max(te, 0.0)
+    t0 = max(te, 0.0) + float(start_delay_s)
     core.start(t0)
 
     saturated = 0

@@ -21,10 +21,12 @@ from emulator.firmware import FirmwareParams
 from emulator.link import NetworkParams
 
 from .barriers import PerformanceFunction
+from .compensation import CompensationParams, parse_compensation
 from .errors import ConfigError
 from .expr import Expression, ExpressionError, parse_expression
 from .generate import GENERATORS, MAX_ROBOTS, GenerateParams, build as build_generated, offsets_for
 from .rigidity import RigidityProblem, check_formation
+from .safety import SafetyParams, parse_safety
 
 __all__ = [
     "FleetConfig",
@@ -155,9 +157,14 @@ class BaselineParams:
 
 @dataclass(frozen=True)
 class ControllerConfig:
+    """The ``controller`` block. latency_compensation and safety are off unless configured
+    (fleet.compensation, fleet.safety), so the paper's law runs as published by default."""
+
     law: str
     fixed_time_ppc: PPCParams
     distance_baseline: BaselineParams
+    latency_compensation: CompensationParams = field(default_factory=CompensationParams)
+    safety: SafetyParams = field(default_factory=SafetyParams)
 
 
 @dataclass(frozen=True)
@@ -455,7 +462,7 @@ _BASELINE_DEFAULTS: dict[str, Any] = {"k": 2.0, "kw": 3.0}
 
 def _controller(value: Any, n: int, formation: FormationSpec) -> ControllerConfig:
     value = _mapping(value if value is not None else {}, "controller")
-    _check_keys(value, ("law", "fixed_time_ppc", "distance_baseline"), "controller")
+    _check_keys(value, ("law", "fixed_time_ppc", "distance_baseline", "latency_compensation", "safety"), "controller")
     law = value.get("law", "fixed_time_ppc")
     if law not in LAWS:
         raise ConfigError("controller.law", f"expected one of {', '.join(LAWS)}", law)
@@ -500,7 +507,9 @@ def _controller(value: Any, n: int, formation: FormationSpec) -> ControllerConfi
         k=_per_item(base["k"], n_edges, "edge", f"{b}.k", positive=True),
         kw=_per_item(base["kw"], n, "robot", f"{b}.kw", positive=True),
     )
-    return ControllerConfig(law, params, baseline)
+    return ControllerConfig(law, params, baseline,
+                            parse_compensation(value.get("latency_compensation"), "controller.latency_compensation"),
+                            parse_safety(value.get("safety"), "controller.safety"))
 
 
 def _reference_velocity(value: Any) -> tuple[Expression, Expression]:

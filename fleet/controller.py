@@ -10,15 +10,20 @@ drive a ControllerCore with explicit times, so they cannot differ.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from emulator.firmware import wrap_angle
+
 from . import wire
 from .barriers import EdgeBounds, edge_bounds
+from .compensation import CompensationInfo, DelayEstimator, SentCommand, firmware_state_of, predict_state, \
+    predictor_params
 from .config import FleetConfig
 from .errors import ConfigError, WireError
 from .laws import DistanceBaseline, FixedTimePPC, Graph, LawOutput
+from .safety import SafetyInfo, safety_scale
 
 __all__ = [
     "build_law",
@@ -77,7 +82,9 @@ class ControlOutput:
     """Commands after the robot model's limits, with the law's output.
 
     v, w : (n,) commands sent [m/s, rad/s]. saturated : (n,) bool, a limit clipped v or w.
-    law : the law's own output (unsaturated commands, errors, barriers).
+    law : the law's own output (unsaturated commands, errors, barriers); with latency
+    compensation, at the predicted poses. compensation : what the compensation did (None when
+    off). safety : the safety layer's factors and guarded edges (None when off).
     """
 
     t: float
@@ -85,6 +92,8 @@ class ControlOutput:
     w: np.ndarray
     saturated: np.ndarray
     law: LawOutput
+    compensation: CompensationInfo | None = None
+    safety: SafetyInfo | None = None
 
 
 class FormationController:
@@ -144,6 +153,9 @@ class RobotLink:
     states_rejected: int = 0
     states_stale: int = 0
     commands_sent: int = 0
+    #: with latency compensation: recent commands by seq, and the delay estimator
+    sent: dict[int, SentCommand] = field(default_factory=dict)
+    estimator: DelayEstimator | None = None
 
 
 class ControllerCore:
@@ -152,7 +164,15 @@ class ControllerCore:
     ``on_state(t, robot_id, payload)`` takes a raw state payload received at t;
     ``tick(t)`` computes and encodes one command per robot. Controller time
     for the law is ``t - t0`` where t0 is given to :meth:`start`.
+
+    With ``controller.latency_compensation`` on, the law runs on the poses predicted for the
+    time the command lands (:mod:`fleet.compensation`); with ``controller.safety`` on, the
+    safety layer scales the commands of robots driving an edge into its bound
+    (:mod:`fleet.safety`). Both are off by default.
     """
+
+    #: Commands kept per robot below the newest reported cmd_seq (for late reports).
+    KEEP_COMMANDS = 64
 
     def __init__(self, config: FleetConfig, law: str | None = None) -> None:
         self.config = config
@@ -160,6 +180,12 @@ class ControllerCore:
         self.links = {rid: RobotLink(rid) for rid in config.robot_ids}
         self.controller: FormationController | None = None
         self.t0 = 0.0
+        self.compensation = config.controller.latency_compensation
+        self.safety = config.controller.safety
+        if self.compensation.enabled:
+            self._model = predictor_params(config.robot_model)
+            for link in self.links.values():
+                link.estimator = DelayEstimator(config.robot_model, self.compensation)
 
     # -- inputs
     def on_state(self, t: float, robot_id: int, payload: bytes) -> bool:
@@ -178,6 +204,8 @@ class ControllerCore:
         link.state = state
         link.received_at = t
         link.states_received += 1
+        if link.estimator is not None:
+            link.estimator.on_state(t, state, link.sent)
         return True
 
     @property
@@ -208,7 +236,48 @@ class ControllerCore:
         """The control output at time t from the newest poses (the first half of :meth:`tick`)."""
         if self.controller is None:
             self.start(t)
-        return self.controller.compute(t - self.t0, self.poses())
+        if self.compensation.enabled:
+            info = self.predict(t)
+            out = replace(self.controller.compute(info.t_law, info.predicted), compensation=info)
+            poses = info.predicted
+        else:
+            poses = self.poses()
+            out = self.controller.compute(t - self.t0, poses)
+        if self.safety.enabled:
+            out = self._guard(out, poses)
+        return out
+
+    def predict(self, t: float) -> CompensationInfo:
+        """Poses predicted for the time a command sent at controller time t lands (see
+        :mod:`fleet.compensation`); a robot without a state keeps its configured pose."""
+        reported = self.poses()
+        predicted = reported.copy()
+        n = self.config.n
+        horizon, down, up, lost = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, int)
+        cap = self.compensation.max_horizon_s
+        for k, rid in enumerate(self.config.robot_ids):
+            link = self.links[rid]
+            est, s = link.estimator, link.state
+            down[k], up[k] = est.downlink_s, est.uplink_s
+            if s is None:
+                continue
+            start = firmware_state_of(s, link.sent.get(s.cmd_seq), self._model)
+            pending = [c for j, c in link.sent.items() if j > s.cmd_seq]  # in seq order (insertion order)
+            h = min(t + down[k], s.stamp + cap)
+            end, lost[k] = predict_state(self._model, start, pending, down[k], h, est.lost_tol_s)
+            horizon[k] = end.t - s.stamp
+            if end is not start:
+                predicted[k] = (end.x, end.y, wrap_angle(end.theta))
+        t_law = t - self.t0 + 0.5 * float(np.mean(down + up))
+        return CompensationInfo(reported, predicted, horizon, down, up, lost, t_law)
+
+    def _guard(self, out: ControlOutput, poses: np.ndarray) -> ControlOutput:
+        ctl = self.controller
+        edge_margin, _ = ctl.margins(out.t, out.law)
+        info = safety_scale(self.safety, ctl.graph.edges, poses, out.v, out.law.z, edge_margin)
+        if not info.active:
+            return replace(out, safety=info)
+        return replace(out, v=out.v * info.scale, safety=info)
 
     def encode(self, stamp: float, out: ControlOutput) -> list[tuple[int, bytes]]:
         """One numbered command per robot from ``out``, stamped ``stamp`` (the send time) [s].
@@ -229,6 +298,13 @@ class ControllerCore:
             link = self.links[rid]
             link.cmd_seq += 1
             link.commands_sent += 1
+            if link.estimator is not None:
+                link.sent[link.cmd_seq] = SentCommand(link.cmd_seq, t, float(v[k]), float(w[k]))
+                if len(link.sent) > 2 * self.KEEP_COMMANDS:  # now and then, drop the old ones
+                    reflected = link.state.cmd_seq if link.state is not None else 0
+                    oldest = max(reflected, link.cmd_seq - 8 * self.KEEP_COMMANDS) - self.KEEP_COMMANDS
+                    for seq in [q for q in link.sent if q < oldest]:
+                        del link.sent[seq]
             messages.append((rid, wire.encode_command(wire.Command(link.cmd_seq, t, float(v[k]), float(w[k])))))
         return messages
 

@@ -159,6 +159,12 @@ DIAGNOSTICS_SCHEMA: dict[str, Any] = {
         "angle_breach": {**_BOOLS, "description": "angle error outside its prescribed bound"},
         "lost": {**_ARR, "items": {"type": "integer"}, "description": "robots whose agent is lost"},
         "stale_edges": {**_BOOLS, "description": "edge touches a lost robot"},
+        "horizon_s": {**_NUMS, "description": "latency compensation: prediction span from each report's stamp "
+                                            "[s] (the law's fields are then at the predicted poses)"},
+        "downlink_est_s": {**_NUMS, "description": "latency compensation: estimated downlink delay [s]"},
+        "uplink_est_s": {**_NUMS, "description": "latency compensation: estimated uplink delay [s]"},
+        "safety_scale": {**_NUMS, "description": "safety layer: factor applied to each robot's v (1: untouched)"},
+        "safety_guarded": {**_BOOLS, "description": "safety layer: edge below its margin threshold"},
     },
     "required": ["t", "t_run", "tick", "lateness_s", "missed"],
 }
@@ -183,6 +189,18 @@ EVENT_SCHEMA: dict[str, Any] = {
 
 
 # --------------------------------------------------------------------------- small pieces
+
+
+def _layers(out: ControlOutput) -> dict[str, Any]:
+    """Diagnostics of the latency compensation and the safety layer, when they are on."""
+    extra: dict[str, Any] = {}
+    if out.compensation is not None:
+        c = out.compensation
+        extra.update(horizon_s=_values(c.horizon_s), downlink_est_s=_values(c.downlink_s),
+                     uplink_est_s=_values(c.uplink_s))
+    if out.safety is not None:
+        extra.update(safety_scale=_values(out.safety.scale), safety_guarded=np.asarray(out.safety.guarded).tolist())
+    return extra
 
 
 def resolve_log_path(template: str, name: str, override: str | os.PathLike[str] | None = None,
@@ -846,7 +864,7 @@ class RealtimeRun:
             "v": _values(out.v), "w": _values(out.w),
             "saturated": np.asarray(out.saturated, bool).tolist(),
             "edge_breach": edge_breach.tolist(), "angle_breach": angle_breach.tolist(),
-            "lost": lost, "stale_edges": stale,
+            "lost": lost, "stale_edges": stale, **_layers(out),
         }, now)
         self._breach_events(now, t_run, edge_breach, angle_breach, edge_margin)
         margin = float(min(np.min(edge_margin), np.min(angle_margin)))

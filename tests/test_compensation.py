@@ -1,0 +1,248 @@
+"""Latency compensation and the safety layer (issue 9): identity on a perfect link, exact
+prediction, the delay estimator against the link model's own delays, the bounds held where the
+paper's law breaks, configuration errors, the safety layer, and the fleet-stress variant."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from emulator import firmware as fw
+from emulator.firmware import FirmwareParams
+from fleet import wire
+from fleet.compensation import (
+    COMPENSATED,
+    CompensationParams,
+    DelayEstimator,
+    SentCommand,
+    compensation_overrides,
+    firmware_state_of,
+    predict_state,
+    predictor_params,
+)
+from fleet.config import load_config, parse_config
+from fleet.controller import ControllerCore
+from fleet.errors import ConfigError
+from fleet.safety import SafetyParams, safety_scale
+from fleet.summary import summarize
+from fleet.virtual import run_virtual
+
+from conftest import LAB_CONFIG
+
+
+@pytest.fixture(scope="module")
+def lab():
+    return load_config(LAB_CONFIG)
+
+
+def _with(config, network=None, controller=None):
+    raw = dict(config.raw)
+    if network is None:
+        raw.pop("network", None)
+    else:
+        raw["network"] = network
+    if controller:
+        raw["controller"] = {**dict(raw.get("controller") or {}), **controller}
+    return parse_config(raw)
+
+
+def _link(delay_ms, jitter_ms=0.0, loss=0.0, seed=1):
+    one = {"delay_ms": delay_ms, "jitter_ms": jitter_ms, "loss": loss}
+    return {"downlink": dict(one), "uplink": dict(one), "seed": seed}
+
+
+ON = {"latency_compensation": {"enabled": True}}
+
+
+# ------------------------------------------------------------------ identity and exactness
+
+
+def test_compensation_is_the_identity_on_a_perfect_link(lab):
+    ticks = []
+    off = run_virtual(_with(lab), duration_s=20.0)
+    on = run_virtual(_with(lab, controller=ON), duration_s=20.0, on_tick=lambda t, out: ticks.append(out))
+    assert_allclose(on.trajectory.poses, off.trajectory.poses, rtol=0, atol=1e-9)
+    assert all(out.compensation is not None for out in ticks)
+    assert max(float(np.max(np.abs(out.compensation.horizon_s))) for out in ticks) == 0.0
+    assert max(float(np.max(np.abs(out.compensation.downlink_s))) for out in ticks) == 0.0
+
+
+def test_off_by_default_and_no_compensation_info(lab):
+    assert not lab.controller.latency_compensation.enabled and not lab.controller.safety.enabled
+    core = ControllerCore(lab)
+    assert all(link.estimator is None for link in core.links.values())
+
+
+def test_prediction_equals_the_true_pose_when_the_command_lands(lab):
+    """300 ms each way, constant: the pose predicted for t + delta is the robot's true pose then."""
+    config = _with(lab, network=_link(300.0), controller=ON)
+    outs = []
+    result = run_virtual(config, duration_s=12.0, on_tick=lambda t, out: outs.append((t, out)))
+    tr = result.trajectory
+    errors = []
+    for t, out in outs:
+        if t < 1.0:
+            continue
+        c = out.compensation
+        for k in range(config.n):
+            when = t + c.downlink_s[k]  # run time at which the command lands (shared clock)
+            if when > tr.t[-1]:
+                continue
+            truth = [np.interp(when, tr.t, tr.poses[:, k, i]) for i in range(2)]
+            errors.append(math.hypot(c.predicted[k, 0] - truth[0], c.predicted[k, 1] - truth[1]))
+    assert max(errors) < 1e-6
+
+
+def test_predict_state_runs_the_firmware_through_the_pending_commands():
+    params = predictor_params(FirmwareParams.amigobot())
+    s = fw.initial_state([0.0, 0.0, 0.0], 0.0)
+    s, _ = fw.receive_command(params, s, 0.0, 1, 0.3, 0.5)
+    s = fw.advance(params, s, 0.4)
+    state = wire.State(4, 0.4, s.x, s.y, s.theta, s.v, s.w, 1, False)
+    sent = [SentCommand(2, 0.25, 0.1, -0.4), SentCommand(3, 0.35, 0.2, 0.0)]
+    delta = 0.1  # command 2 was due at 0.35, before the report, but is not in it: lost
+    start = firmware_state_of(state, SentCommand(1, 0.0, 0.3, 0.5), params)
+    end, lost = predict_state(params, start, sent, delta, 0.6, lost_tol=0.01)
+    assert lost == 1  # due 50 ms before the report's stamp and not in it
+    # by hand: command 3 lands at 0.45
+    ref, _ = fw.receive_command(params, s, 0.45, 3, 0.2, 0.0)
+    ref = fw.advance(params, ref, 0.6)
+    assert_allclose([end.x, end.y, end.theta, end.v, end.w], [ref.x, ref.y, ref.theta, ref.v, ref.w], atol=1e-12)
+    # at or before the stamp: nothing is propagated
+    same, _ = predict_state(params, start, sent, delta, 0.4, 0.01)
+    assert same is start
+
+
+# ------------------------------------------------------------------ the delay estimator
+
+
+def test_a_single_report_window_gives_the_exact_landing_time():
+    params = FirmwareParams.amigobot()
+    est = DelayEstimator(params, CompensationParams(enabled=True))
+    sent = {1: SentCommand(1, 0.0, 0.3, 1.0), 2: SentCommand(2, 0.1, 0.1, -1.0)}
+    s = fw.initial_state([0.0, 0.0, 0.0], 0.0)
+    s, _ = fw.receive_command(params, s, 0.037, 1, 0.3, 1.0)  # command 1 took 37 ms
+    s = fw.advance(params, s, 0.2)
+    est.on_state(0.25, wire.State(0, 0.2, s.x, s.y, s.theta, s.v, s.w, 1, False), sent)
+    s, _ = fw.receive_command(params, s, 0.1 + 0.163, 2, 0.1, -1.0)  # command 2 took 163 ms
+    s = fw.advance(params, s, 0.3)
+    est.on_state(0.35, wire.State(1, 0.3, s.x, s.y, s.theta, s.v, s.w, 2, False), sent)
+    assert est.samples == 1
+    assert est.downlink_s == pytest.approx(0.163, abs=1e-6)
+    assert est.uplink_s == pytest.approx(0.05)
+
+
+def _estimates(config, duration):
+    """Run with compensation; return (last tick's CompensationInfo, true down/up delays per robot [s])."""
+    up = {rid: [] for rid in config.robot_ids}
+
+    def record(topic, payload, t, publish):
+        if topic.endswith("/link"):
+            batch = wire.decode_link_batch(payload)
+            up[batch["robot"]].extend(e["delay"] for e in batch["events"] if e["event"] == "state_delayed")
+
+    outs = []
+    result = run_virtual(config, duration_s=duration, record=record, measure_delays=True,
+                         on_tick=lambda t, out: outs.append(out.compensation))
+    down = {rid: 1e-3 * np.asarray(d) for rid, d in result.delays_ms.items()}
+    return outs[-1], down, {rid: np.asarray(u) for rid, u in up.items()}
+
+
+def test_delay_estimator_tracks_a_jittery_link_within_10_ms(lab):
+    config = _with(lab, network=_link(50.0, 10.0, seed=3), controller=ON)
+    info, down, up = _estimates(config, 30.0)
+    for k, rid in enumerate(config.robot_ids):
+        assert abs(info.downlink_s[k] - down[rid].mean()) < 0.010
+        assert abs(info.uplink_s[k] - up[rid].mean()) < 0.010
+        assert abs(info.downlink_s[k] + info.uplink_s[k] - 0.100) < 0.010  # the round trip
+
+
+def test_delay_estimator_is_exact_on_a_constant_link(lab):
+    config = _with(lab, network=_link(200.0), controller=ON)
+    info, _, _ = _estimates(config, 10.0)
+    assert_allclose(info.downlink_s, 0.2, atol=1e-6)
+    assert_allclose(info.uplink_s, 0.2, atol=1e-9)
+
+
+# ------------------------------------------------------------------ what it is for
+
+
+def test_compensation_holds_the_bounds_where_the_paper_law_breaks(lab):
+    """300 ms one way with AmigoBot ramps: the published law leaves its bounds within seconds."""
+    verdicts = {}
+    for name, controller in (("paper", None), ("compensated", ON)):
+        config = _with(lab, network=_link(300.0, loss=0.1), controller=controller)
+        result = run_virtual(config, duration_s=12.0)
+        summary = summarize(config, "fixed_time_ppc", "sampled", result.trajectory, result.compute_s)
+        verdicts[name] = summary
+    assert any(verdicts["paper"]["violations"].values())
+    assert not any(verdicts["compensated"]["violations"].values())
+    assert verdicts["compensated"]["worst_margin"] > 0.1
+
+
+# ------------------------------------------------------------------ configuration
+
+
+def test_configuration_keys_and_field_paths(lab):
+    on = _with(lab, controller={"latency_compensation": {"enabled": True, "window": 9, "fixed_downlink_ms": 20},
+                                "safety": {"enabled": True, "margin": 0.3}})
+    lc, sf = on.controller.latency_compensation, on.controller.safety
+    assert (lc.enabled, lc.window, lc.fixed_downlink_ms, sf.enabled, sf.margin) == (True, 9, 20.0, True, 0.3)
+    assert _with(lab, controller={"latency_compensation": True}).controller.latency_compensation.enabled
+    cases = [
+        ({"latency_compensation": {"enabled": "yes"}}, "controller.latency_compensation.enabled"),
+        ({"latency_compensation": {"window": 0}}, "controller.latency_compensation.window"),
+        ({"latency_compensation": {"max_horizon_s": -1}}, "controller.latency_compensation.max_horizon_s"),
+        ({"latency_compensation": {"windw": 3}}, "controller.latency_compensation.windw"),
+        ({"latency_compensation": [1]}, "controller.latency_compensation"),
+        ({"safety": {"margin": 1.5}}, "controller.safety.margin"),
+        ({"safety": {"margn": 0.1}}, "controller.safety.margn"),
+    ]
+    for controller, path in cases:
+        with pytest.raises(ConfigError, match=path.replace(".", r"\.")) as info:
+            _with(lab, controller=controller)
+        assert info.value.path == path
+
+
+def test_the_stress_variant_switches_compensation_on_and_keeps_tunables(lab):
+    raw = {**dict(lab.raw), "controller": {**dict(lab.raw["controller"]),
+                                           "latency_compensation": {"window": 7}}}
+    config = parse_config({**raw, **compensation_overrides(raw)})
+    assert config.controller.latency_compensation.enabled
+    assert config.controller.latency_compensation.window == 7
+    assert config.controller.law == "fixed_time_ppc"
+
+
+# ------------------------------------------------------------------ the safety layer
+
+
+def test_safety_slows_only_robots_driving_an_edge_into_its_bound():
+    params = SafetyParams(enabled=True, margin=0.2)
+    edges = np.array([[0, 1]])
+    poses = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # robot 0 heads +x, away from robot 1
+    v = np.array([0.2, 0.2])  # both forward: 0 moves apart, 1 moves toward 0
+    near_upper = safety_scale(params, edges, poses, v, z=np.array([0.5]), edge_margin=np.array([0.05]))
+    assert_allclose(near_upper.scale, [0.25, 1.0])  # 0.05 / 0.2 for the robot pulling apart
+    assert near_upper.guarded.tolist() == [True] and near_upper.active
+    near_lower = safety_scale(params, edges, poses, v, z=np.array([-0.5]), edge_margin=np.array([0.1]))
+    assert_allclose(near_lower.scale, [1.0, 0.5])
+    clear = safety_scale(params, edges, poses, v, z=np.array([0.5]), edge_margin=np.array([0.6]))
+    assert_allclose(clear.scale, [1.0, 1.0])
+    assert not clear.active and not clear.guarded.any()
+    beyond = safety_scale(SafetyParams(enabled=True, reverse=0.5), edges, poses, v, np.array([0.5]),
+                          np.array([-1.0]))
+    assert_allclose(beyond.scale, [-0.5, 1.0])  # past the bound: backs away, at most half speed
+
+
+def test_safety_interventions_are_reported_per_tick(lab):
+    config = _with(lab, network=_link(300.0), controller={"safety": {"enabled": True, "margin": 0.95}})
+    outs = []
+    run_virtual(config, duration_s=3.0, on_tick=lambda t, out: outs.append(out))
+    assert all(out.safety is not None and out.compensation is None for out in outs)
+    active = [out for out in outs if out.safety.active]
+    assert active, "a 0.95 threshold guards every edge off its desired distance"
+    for out in active:
+        assert np.all(np.abs(out.v) <= np.abs(out.law.v) + 1e-12)

@@ -1,0 +1,183 @@
+"""``fleet-stress``: a robustness sweep over link conditions (shared/CONTRACTS.md sections 1 and 5).
+
+::
+
+    fleet-stress --config FILE --latency-ms LIST --loss LIST [--seeds N] [--jobs N] [--out DIR]
+                 [--realtime] [--law A,B] [--jitter-ms LIST] [--burst MEAN_BURST_LEN]
+                 [--profile NAME] [--phase random|aligned] [--duration S] [--no-figures] [--quiet]
+
+Every law x jitter x loss x latency x seed is one run: in virtual time by default (``--jobs``
+worker processes), or with ``--realtime`` the real ``fleet-controller`` process and its
+``robot-agent`` processes over Zenoh on loopback, one run after the other (each takes its
+duration plus a few seconds of start-up). What the numbers mean (latency on both directions,
+jitter 0 unless given, ``--burst`` for Gilbert-Elliott loss, seeds) is in :mod:`fleet.stress`.
+
+Writes into DIR (default ``out/stress-{name}``, ``out/stress-{name}-realtime``):
+``results.csv`` and ``results.json`` (one row per run), ``sweep.json`` (the grid, per-condition
+cells and the frontier), ``runs/`` (one summary.json per run; with ``--realtime`` also each
+run's configuration and MCAP log), ``heatmaps.png``, ``frontier.png`` and ``report.md``.
+A progress bar goes to stderr, the frontier in one line per law at the end.
+
+Exit codes: 0 the sweep ran (violations are results); 2 bad usage (a negative latency, a loss
+outside [0, 1], an empty list, an unknown law, a bad configuration), one line; 3 a runtime fault.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+from .. import stress
+from ..config import load_config
+from ..errors import ConfigError
+from .common import OneLineParser, parse_list, positive_float, run
+
+PROG = "fleet-stress"
+
+
+def _default_jobs() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _count(flag: str):
+    def convert(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} expects a whole number, got {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{flag} expects a positive whole number, got {text!r}")
+        return value
+
+    return convert
+
+
+def _number(flag: str):
+    def convert(text: str) -> float:
+        try:
+            return float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} expects a number, got {text!r}") from None
+
+    return convert
+
+
+def build_parser() -> OneLineParser:
+    p = OneLineParser(
+        prog=PROG,
+        description="Sweep link conditions (latency x loss x seeds, per law) and tabulate whether the "
+        "formation keeps its prescribed bounds. Virtual time by default; --realtime runs the real "
+        "processes over Zenoh.",
+    )
+    p.add_argument("--config", required=True, metavar="FILE", help="fleet configuration (YAML)")
+    p.add_argument("--latency-ms", required=True, metavar="LIST",
+                   help="comma-separated mean one-way delays [ms], applied to downlink and uplink")
+    p.add_argument("--loss", required=True, metavar="LIST",
+                   help="comma-separated loss probabilities in [0, 1], applied to downlink and uplink")
+    p.add_argument("--seeds", type=_count("--seeds"), default=3, metavar="N",
+                   help="runs per condition, with network.seed = 0 .. N-1 (default 3)")
+    p.add_argument("--jobs", type=_count("--jobs"), default=_default_jobs(), metavar="N",
+                   help="worker processes for virtual-time runs (default: the CPUs available; "
+                        "ignored with --realtime)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/stress-{name}[-realtime])")
+    p.add_argument("--realtime", action="store_true",
+                   help="run each condition as the fleet-controller process over Zenoh, one after the other")
+    p.add_argument("--law", metavar="A,B",
+                   help=f"laws to run every condition under: {', '.join(stress.available_laws())} (default: the config's)")
+    p.add_argument("--jitter-ms", metavar="LIST",
+                   help="comma-separated delay standard deviations [ms] (default 0: constant delay, "
+                        "or the profile's jitter with --profile)")
+    p.add_argument("--burst", type=_number("--burst"), metavar="MEAN_BURST_LEN",
+                   help="Gilbert-Elliott loss with this mean burst length [packets] (r = 1/L); "
+                        "--loss is then the long-run loss rate")
+    p.add_argument("--profile", metavar="NAME",
+                   help="start every link from this built-in profile (wifi-good, wifi-typical, wifi-congested)")
+    p.add_argument("--phase", choices=stress.PHASES, default="random",
+                   help="virtual time: report cycles at seeded random offsets from the ticks, as in real "
+                        "time (random, default), or every report exactly on a tick (aligned, as fleet-sim)")
+    p.add_argument("--duration", type=positive_float("--duration"), metavar="S",
+                   help="run length [s] (default: the config's duration_s)")
+    p.add_argument("--no-figures", action="store_true", help="tables and report only")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no closing lines")
+    return p
+
+
+def sweep_from_args(args: argparse.Namespace) -> tuple[stress.Sweep, object]:
+    """The validated sweep and configuration; ConfigError naming the flag otherwise."""
+    config = load_config(args.config)
+    laws = parse_list(args.law, str, "--law") if args.law else [config.controller.law]
+    jitters = parse_list(args.jitter_ms, float, "--jitter-ms") if args.jitter_ms is not None else [None]
+    sweep = stress.Sweep(
+        config_path=args.config,
+        laws=tuple(laws),
+        latencies_ms=tuple(parse_list(args.latency_ms, float, "--latency-ms")),
+        losses=tuple(parse_list(args.loss, float, "--loss")),
+        seeds=args.seeds,
+        jitters_ms=tuple(jitters),
+        burst=args.burst,
+        profile=args.profile,
+        duration_s=args.duration,
+        realtime=args.realtime,
+        phase=args.phase,
+    )
+    return sweep, sweep.check()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2, one line already printed)
+        return int(exc.code or 0)
+
+    def body() -> int:
+        sweep, config = sweep_from_args(args)
+        out = Path(args.out or f"out/stress-{config.name}{'-realtime' if sweep.realtime else ''}")
+        try:
+            (out / "runs").mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError("--out", f"cannot create the folder: {exc.strerror}", str(out)) from None
+        n = len(sweep.conditions())
+        console = Console(stderr=True)
+        columns = (TextColumn("[bold]fleet-stress[/]"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn())
+        with Progress(*columns, console=console, disable=args.quiet, transient=False) as progress:
+            task = progress.add_task("runs", total=n, last="")
+
+            def on_done(_i: int, row: dict) -> None:
+                verdict = "fault" if row.get("fault") else ("violated" if row["violation_any"] else "ok")
+                progress.update(task, advance=1,
+                                last=f"{row['latency_ms']:g} ms/{row['loss']:g}/s{row['seed']}: {verdict}")
+
+            result = stress.run_sweep(sweep, jobs=args.jobs, on_done=on_done, workdir=out / "runs")
+        paths = stress.write_outputs(out, result, config, figures=not args.no_figures)
+        if not args.quiet:
+            front = stress.frontier(stress.aggregate(result.rows))
+            for line in stress.finding(front):
+                print(f"{PROG}: {line.replace('**', '')}", file=sys.stderr)
+            faults = sum(bool(r.get("fault")) for r in result.rows)
+            print(f"{PROG}: {n} runs in {result.wall_s:.1f} s ({result.jobs} job(s))"
+                  + (f", {faults} never started" if faults else "") + f" -> {paths['report']}", file=sys.stderr)
+        return 0
+
+    return run(PROG, body)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

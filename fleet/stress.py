@@ -1,0 +1,955 @@
+"""Robustness sweeps over link conditions (``fleet-stress``; ../shared/CONTRACTS.md sections 1, 5).
+
+A sweep runs every condition of a grid -- law x jitter x loss x latency x seed -- and reduces
+each run to one row of a table; :func:`aggregate` and :func:`frontier` reduce the table to
+cells (one per condition, over seeds) and to the largest latency each law holds its bounds at.
+
+What one condition means
+------------------------
+latency_ms
+    The mean one-way delay, applied to both the downlink (controller -> robot) and the uplink
+    (robot -> controller) of every robot.
+jitter_ms
+    The standard deviation of that delay (``normal`` distribution truncated at 0, see
+    :mod:`emulator.link`). **Default 0**: the delay is constant, so latency is the one
+    controlled variable; ``--jitter-ms`` makes jitter a grid dimension of its own. With
+    ``--profile`` the default is the profile's jitter instead.
+loss
+    The loss probability on both directions. ``random`` loss by default; with ``burst`` (the
+    mean burst length L, in packets) the loss is Gilbert-Elliott with ``r = 1/L`` and ``loss``
+    its long-run rate (``p`` derived from it; no loss in the good state, total loss in the bad).
+seed
+    Run k of a condition uses ``network.seed = k`` (k = 0 .. seeds-1): the same seed gives
+    the same run, in any process and in any order.
+phase
+    Where each robot's report cycle falls relative to the controller's ticks. ``random``
+    (default): every agent starts at its own offset, uniform in one report period, and the
+    controller starts its schedule a further offset, uniform in one tick period, after it
+    holds every robot's first state -- both drawn from the seed -- so a state waits anywhere
+    between 0 and one period for the tick that uses it, as in a real-time run (whose phases
+    are whatever the processes' start-up made them). ``aligned``: every report lands exactly
+    on a tick (``fleet-sim --mode sampled``): the best case, which can overstate the latency
+    a law tolerates by up to a report period.
+profile
+    Optional built-in link profile (:data:`emulator.link.PROFILES`) the link starts from: its
+    delay distribution, loss model and duplication stay; latency, loss (and jitter, when
+    given) replace its numbers.
+
+The configuration's own ``network`` block (including per-robot overrides) is replaced as a
+whole by the condition's; everything else in the configuration is kept.
+
+Laws
+----
+:func:`law_variant` maps the name in the ``law`` column to a :class:`LawVariant`: the base
+law the controller runs plus an optional change to the configuration. The laws of
+:data:`fleet.config.LAWS` are their own variants. ``fixed_time_ppc+compensation`` is reserved
+for the latency-compensated variant: it plugs in with :func:`register_law` (at import of a
+module this one imports, so pool workers know it too).
+
+Determinism
+-----------
+A row depends only on the condition (and the configuration and duration): rows come back in
+grid order whatever the number of worker processes, and ``results.json`` is byte-identical
+between two sweeps of the same grid apart from ``compute_s``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import csv
+import io
+import json
+import math
+import multiprocessing
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # no screen; must precede pyplot
+
+import matplotlib.pyplot as plt
+import numpy as np
+import yaml
+from matplotlib.colors import TwoSlopeNorm
+
+from emulator.link import NetworkParams
+from emulator.seeding import REPORT_PHASE, make_rng
+
+from . import wire
+from .config import LAWS, FleetConfig, load_config, parse_config
+from .errors import ConfigError, FleetError, RuntimeFault
+from .figures import DPI
+from .summary import json_ready, summarize
+from .virtual import run_virtual
+
+__all__ = [
+    "VIOLATION_KEYS",
+    "PHASES",
+    "COLUMNS",
+    "RESERVED_LAWS",
+    "LawVariant",
+    "register_law",
+    "law_variant",
+    "available_laws",
+    "Condition",
+    "Sweep",
+    "SweepResult",
+    "network_block",
+    "run_condition",
+    "run_realtime_condition",
+    "run_sweep",
+    "aggregate",
+    "frontier",
+    "finding",
+    "write_csv",
+    "write_json",
+    "write_figures",
+    "write_report",
+    "write_outputs",
+    "MODE_VIRTUAL",
+    "MODE_REALTIME",
+]
+
+VIOLATION_KEYS = ("ppc", "collision", "connectivity", "angle")
+PHASES = ("random", "aligned")
+MODE_VIRTUAL = "sampled"  # the summary's name for a virtual-time run
+MODE_REALTIME = "realtime"
+
+#: Columns of results.csv, in order (CONTRACTS.md section 5 and more). Units in the names.
+COLUMNS = (
+    "law", "mode", "latency_ms", "jitter_ms", "loss", "burst", "profile", "phase", "seed", "duration_s",
+    "violation_ppc", "violation_collision", "violation_connectivity", "violation_angle",
+    "violation_any", "worst_margin", "settling_time_s", "final_error_max", "max_abs_error",
+    "delivery_ratio", "delay_p50_ms", "delay_p90_ms", "delay_p99_ms", "saturated_fraction",
+    "compute_s", "fault",
+)
+_BOOL_COLUMNS = frozenset(c for c in COLUMNS if c.startswith("violation_"))
+
+# ------------------------------------------------------------------ laws
+
+
+@dataclass(frozen=True)
+class LawVariant:
+    """A law as the ``law`` column names it.
+
+    name : the column's value. base : the law of :data:`fleet.config.LAWS` the controller runs
+    (``--law`` of fleet-controller). overrides : optional ``raw config mapping -> top-level keys
+    to replace`` (e.g. a ``controller`` block that switches compensation on); must be a
+    module-level function so worker processes can use it.
+    """
+
+    name: str
+    base: str
+    overrides: Callable[[Mapping[str, Any]], dict[str, Any]] | None = None
+
+    def config_overrides(self, raw: Mapping[str, Any]) -> dict[str, Any]:
+        return dict(self.overrides(raw)) if self.overrides else {}
+
+
+#: Names kept for variants that are not implemented yet, with what they will be.
+RESERVED_LAWS = {
+    "fixed_time_ppc+compensation": "the latency-compensated variant of fixed_time_ppc (not available yet)",
+}
+_LAWS: dict[str, LawVariant] = {name: LawVariant(name, name) for name in LAWS}
+
+
+def register_law(variant: LawVariant) -> None:
+    """Make ``variant`` available under its name (a reserved name included)."""
+    if variant.base not in LAWS:
+        raise ValueError(f"{variant.name}: base law {variant.base!r} is not one of {LAWS}")
+    _LAWS[variant.name] = variant
+
+
+def available_laws() -> tuple[str, ...]:
+    return tuple(_LAWS)
+
+
+def law_variant(name: str) -> LawVariant:
+    """The variant called ``name``; ConfigError (field ``--law``) if there is none."""
+    if name in _LAWS:
+        return _LAWS[name]
+    if name in RESERVED_LAWS:
+        raise ConfigError("--law", f"{name} is reserved for {RESERVED_LAWS[name]}", name)
+    raise ConfigError("--law", f"expected one or more of {', '.join(_LAWS)}", name)
+
+
+# ------------------------------------------------------------------ conditions
+
+
+def network_block(latency_ms: float, loss: float, seed: int, jitter_ms: float | None = 0.0,
+                  burst: float | None = None, profile: str | None = None) -> dict[str, Any]:
+    """The ``network`` configuration block of one condition (see the module docstring).
+
+    ``jitter_ms`` None keeps the profile's jitter (0 without a profile).
+    """
+    link: dict[str, Any] = {"delay_ms": float(latency_ms), "loss": float(loss)}
+    if jitter_ms is not None:
+        link["jitter_ms"] = float(jitter_ms)
+    elif profile is None:
+        link["jitter_ms"] = 0.0
+    if burst is not None:
+        link["loss_model"] = "gilbert_elliott"
+        link["r"] = 1.0 / float(burst)
+    block: dict[str, Any] = {"downlink": dict(link), "uplink": dict(link), "seed": int(seed)}
+    if profile is not None:
+        block["profile"] = profile
+    return block
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One run of a sweep: law name, link parameters (ms, probability), seed, profile."""
+
+    law: str
+    latency_ms: float
+    loss: float
+    seed: int
+    jitter_ms: float | None = 0.0
+    burst: float | None = None
+    profile: str | None = None
+    phase: str = "random"
+
+    def __post_init__(self) -> None:
+        for name in ("latency_ms", "loss", "jitter_ms", "burst"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, float(value))
+
+    def network(self) -> dict[str, Any]:
+        return network_block(self.latency_ms, self.loss, self.seed, self.jitter_ms, self.burst, self.profile)
+
+    @property
+    def name(self) -> str:
+        """A file-name-safe label, unique within a sweep."""
+        jit = "" if self.jitter_ms in (None, 0.0) else f"-jit{self.jitter_ms:g}"
+        return f"{self.law.replace('+', '_')}-lat{self.latency_ms:g}-loss{self.loss:g}{jit}-seed{self.seed}"
+
+    def overrides(self, raw: Mapping[str, Any]) -> dict[str, Any]:
+        """Top-level configuration keys this condition replaces."""
+        return {"network": self.network(), **law_variant(self.law).config_overrides(raw)}
+
+    def phases(self, config: FleetConfig) -> tuple[dict[int, float], float]:
+        """Virtual-time phases: (agent start per robot id [s], controller start delay [s]).
+
+        ``random``: uniform in one report period per robot (stream ``(seed, id, REPORT_PHASE)``)
+        and uniform in one tick period for the controller (stream ``(seed, 0, REPORT_PHASE)``).
+        """
+        if self.phase == "aligned":
+            return {}, 0.0
+        period = config.robot_model.report_period_s
+        starts = {rid: float(make_rng(self.seed, rid, REPORT_PHASE).random()) * period for rid in config.robot_ids}
+        delay = float(make_rng(self.seed, 0, REPORT_PHASE).random()) / config.rate_hz
+        return starts, delay
+
+
+def _flag_for(path: str) -> str:
+    leaf = path.rsplit(".", 1)[-1]
+    return {"delay_ms": "--latency-ms", "jitter_ms": "--jitter-ms", "loss": "--loss", "r": "--burst",
+            "p": "--loss", "profile": "--profile", "distribution": "--profile"}.get(leaf, path)
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A grid of conditions and how to run it.
+
+    Grid values are sorted and de-duplicated. Raises ConfigError (naming the flag) on a
+    negative or non-finite latency or jitter, a loss outside [0, 1], an empty list, fewer
+    than one seed, a burst length below 1 packet, or an unknown law.
+    """
+
+    config_path: str
+    laws: tuple[str, ...]
+    latencies_ms: tuple[float, ...]
+    losses: tuple[float, ...]
+    seeds: int = 3
+    jitters_ms: tuple[float | None, ...] = (None,)
+    burst: float | None = None
+    profile: str | None = None
+    duration_s: float | None = None
+    realtime: bool = False
+    phase: str = "random"
+
+    def __post_init__(self) -> None:
+        def numbers(values: Iterable[float], flag: str, lo: float, hi: float = math.inf) -> tuple[float, ...]:
+            out = []
+            for v in values:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise ConfigError(flag, "expected finite numbers", v)
+                if not lo <= v <= hi:
+                    where = f"in [{lo:g}, {hi:g}]" if math.isfinite(hi) else f">= {lo:g}"
+                    raise ConfigError(flag, f"every value must be {where}", v)
+                out.append(float(v))
+            if not out:
+                raise ConfigError(flag, "expected at least one value")
+            return tuple(sorted(set(out)))
+
+        object.__setattr__(self, "latencies_ms", numbers(self.latencies_ms, "--latency-ms", 0.0))
+        object.__setattr__(self, "losses", numbers(self.losses, "--loss", 0.0, 1.0))
+        jit = tuple(self.jitters_ms)
+        if jit != (None,):
+            jit = numbers(jit, "--jitter-ms", 0.0)
+        object.__setattr__(self, "jitters_ms", jit)
+        if not self.laws:
+            raise ConfigError("--law", "expected at least one law")
+        laws = tuple(dict.fromkeys(self.laws))
+        for name in laws:
+            law_variant(name)
+        object.__setattr__(self, "laws", laws)
+        if isinstance(self.seeds, bool) or not isinstance(self.seeds, int) or self.seeds < 1:
+            raise ConfigError("--seeds", "expected a positive integer", self.seeds)
+        if self.burst is not None and not (math.isfinite(self.burst) and self.burst >= 1.0):
+            raise ConfigError("--burst", "expected a mean burst length of at least 1 packet", self.burst)
+        if self.phase not in PHASES:
+            raise ConfigError("--phase", f"expected one of {', '.join(PHASES)}", self.phase)
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ConfigError("--duration", "expected a positive number of seconds", self.duration_s)
+
+    def conditions(self) -> list[Condition]:
+        """Every run, in table order: law, jitter, loss, latency, seed."""
+        return [Condition(law, lat, loss, seed, jit, self.burst, self.profile, self.phase)
+                for law in self.laws for jit in self.jitters_ms for loss in self.losses
+                for lat in self.latencies_ms for seed in range(self.seeds)]
+
+    def check(self) -> FleetConfig:
+        """Validate the configuration and every link of the grid before anything runs.
+
+        Returns the loaded configuration; raises ConfigError naming the flag (or the
+        configuration field) at fault.
+        """
+        config = load_config(self.config_path)
+        seen = set()
+        for cond in self.conditions():
+            key = (cond.latency_ms, cond.loss, cond.jitter_ms)
+            if key in seen:
+                continue
+            seen.add(key)
+            try:
+                NetworkParams.from_config(cond.network())
+            except ConfigError as exc:
+                what = f"latency {cond.latency_ms:g} ms, loss {cond.loss:g}"
+                if cond.burst is not None:
+                    what += f", burst {cond.burst:g}"
+                raise ConfigError(_flag_for(exc.path), f"{what} gives an invalid link: {exc}") from None
+        for law in self.laws:  # each variant's full configuration, once
+            first = replace(self.conditions()[0], law=law)
+            config.with_overrides(**first.overrides(config.raw))
+        return config
+
+
+# ------------------------------------------------------------------ one run
+
+
+def _percentile(values: np.ndarray, q: float) -> float | None:
+    """The q-th percentile [ms] to the nanosecond (delays are differences of times in s)."""
+    return round(float(np.percentile(values, q)), 6) if values.size else None
+
+
+def _row(cond: Condition, mode: str, duration_s: float, summary: Mapping[str, Any] | None,
+         delays_ms: np.ndarray, delivery_ratio: float | None, saturated_fraction: float | None,
+         compute_s: float, jitter_ms: float, fault: str = "") -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "law": cond.law, "mode": mode, "latency_ms": cond.latency_ms, "jitter_ms": jitter_ms,
+        "loss": cond.loss, "burst": cond.burst, "profile": cond.profile,
+        "phase": None if mode == MODE_REALTIME else cond.phase, "seed": cond.seed, "duration_s": duration_s,
+    }
+    if summary is None:  # the run never started: no verdicts
+        row.update({f"violation_{k}": None for k in (*VIOLATION_KEYS, "any")})
+        row.update(worst_margin=None, settling_time_s=None, final_error_max=None, max_abs_error=None)
+    else:
+        v = summary["violations"]
+        row.update({f"violation_{k}": bool(v[k]) for k in VIOLATION_KEYS})
+        row["violation_any"] = any(v[k] for k in VIOLATION_KEYS)
+        row["worst_margin"] = summary["worst_margin"]
+        row["settling_time_s"] = summary["settling_time_s"]
+        row["final_error_max"] = max(abs(e) for e in summary["final_error"])
+        row["max_abs_error"] = max(max(abs(e) for e in summary["max_error"]),
+                                   max(abs(e) for e in summary["min_error"]))
+    row.update(
+        delivery_ratio=delivery_ratio,
+        delay_p50_ms=_percentile(delays_ms, 50), delay_p90_ms=_percentile(delays_ms, 90),
+        delay_p99_ms=_percentile(delays_ms, 99),
+        saturated_fraction=saturated_fraction, compute_s=compute_s, fault=fault,
+    )
+    return json_ready(row)
+
+
+def _stress_info(cond: Condition, jitter_ms: float, **more: Any) -> dict[str, Any]:
+    return {"law": cond.law, "latency_ms": cond.latency_ms, "jitter_ms": jitter_ms, "loss": cond.loss,
+            "burst": cond.burst, "profile": cond.profile, "seed": cond.seed, **more}
+
+
+@lru_cache(maxsize=8)
+def _load(path: str) -> FleetConfig:
+    return load_config(path)
+
+
+def run_condition(config_path: str, cond: Condition, duration_s: float | None = None
+                  ) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """One condition in virtual time: ``(row, summary)`` (summary None if the run never started).
+
+    The configuration is loaded here (once per process) and re-validated with the condition's
+    overrides, so this is what a pool worker runs. A run whose controller never starts (no
+    state from some robot within ``runtime.startup_timeout_s``) is a row with ``fault`` set
+    and no verdicts.
+    """
+    base = _load(str(config_path))
+    config = base.with_overrides(**cond.overrides(base.raw))
+    variant = law_variant(cond.law)
+    duration = config.duration_s if duration_s is None else float(duration_s)
+    jitter = config.network.downlink.jitter_ms
+    starts, delay = cond.phases(config)
+    try:
+        result = run_virtual(config, variant.base, duration, measure_delays=True, agent_start_s=starts,
+                             start_delay_s=delay)
+    except RuntimeFault as exc:
+        return _row(cond, MODE_VIRTUAL, duration, None, np.empty(0), None, None, 0.0, jitter, str(exc)), None
+    delays = np.concatenate([np.asarray(result.delays_ms[r], float) for r in config.robot_ids])
+    extra = {"delivery_ratio": result.delivery_ratio, "saturated_fraction": result.saturated_fraction,
+             "ticks": result.ticks,
+             "stress": _stress_info(cond, jitter, phase=cond.phase, start_delay_s=delay,
+                                    agent_start_s={str(k): v for k, v in starts.items()})}
+    summary = summarize(config, variant.base, MODE_VIRTUAL, result.trajectory, result.compute_s, extra)
+    summary["law"] = cond.law
+    row = _row(cond, MODE_VIRTUAL, duration, summary, delays, result.delivery_ratio,
+               result.saturated_fraction, result.compute_s, jitter)
+    return row, json_ready(summary)
+
+
+def _run_job(args: tuple[str, Condition, float | None]) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    return run_condition(*args)
+
+
+# ------------------------------------------------------------------ one run in real time
+
+_REPO = Path(__file__).resolve().parents[1]
+#: Seconds a real-time run may take beyond its duration and start-up timeout before it is killed.
+REALTIME_GRACE_S = 60.0
+
+
+def _log_link_stats(log_path: Path, config: FleetConfig) -> tuple[np.ndarray, float | None]:
+    """Downlink delays [ms] (agent delivery time - command stamp) and saturated share, from a log."""
+    from .realtime import DIAGNOSTICS_TOPIC
+    from .recorder import read_messages
+
+    contents = read_messages(log_path)
+    delays: list[float] = []
+    for rid in config.robot_ids:
+        stamps = {}
+        for m in contents.topic(wire.cmd_key(config.fleet_id, rid)):
+            try:
+                cmd = wire.decode_command(m.data)
+            except FleetError:
+                continue
+            stamps[cmd.seq] = cmd.stamp
+        for m in contents.topic(wire.link_key(config.fleet_id, rid)):
+            try:
+                batch = wire.decode_link_batch(m.data)
+            except FleetError:
+                continue
+            for ev in batch["events"]:
+                if ev.get("event") == "delayed" and ev.get("seq") in stamps:
+                    delays.append(1e3 * (ev["t"] + ev["delay"] - stamps[ev["seq"]]))
+    saturated = [s for m in contents.topic(DIAGNOSTICS_TOPIC) for s in (m.decode().get("saturated") or [])]
+    return np.asarray(delays, float), (sum(saturated) / len(saturated) if saturated else None)
+
+
+def run_realtime_condition(config_path: str, cond: Condition, duration_s: float | None, workdir: Path,
+                           fleet_id: str | None = None) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """One condition in real time: the ``fleet-controller`` process (which spawns its agents).
+
+    Writes ``workdir/NAME.yaml`` (the configuration with the condition's network block, a
+    fleet id of its own, so concurrent sweeps never interact), the run's ``NAME.mcap`` log
+    and the controller's ``NAME.summary.json`` beside it. Returns ``(row, summary)``; a run
+    that exits 3 (e.g. no state from a robot in time) is a row with ``fault`` set.
+
+    Raises
+    ------
+    ConfigError
+        The controller rejected the configuration (exit 2).
+    RuntimeFault
+        The controller did not end within duration + start-up timeout + REALTIME_GRACE_S.
+    """
+    from .realtime import summary_path_for
+
+    base = load_config(config_path)
+    raw = {**dict(base.raw), **cond.overrides(base.raw)}
+    raw["fleet_id"] = fleet_id or f"stress{os.getpid()}{time.monotonic_ns() % 10**9}"
+    config = parse_config(raw, "", str(config_path))
+    variant = law_variant(cond.law)
+    duration = config.duration_s if duration_s is None else float(duration_s)
+    workdir = Path(workdir).resolve()  # the controller runs in it: every path absolute
+    workdir.mkdir(parents=True, exist_ok=True)
+    cfg_path = workdir / f"{cond.name}.yaml"
+    cfg_path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    log_path = workdir / f"{cond.name}.mcap"
+    cmd = [sys.executable, "-m", "fleet.cli.controller", "--config", str(cfg_path), "--duration", repr(duration),
+           "--log", str(log_path), "--quiet", "--law", variant.base]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(_REPO), *filter(None, [env.get("PYTHONPATH")])])
+    timeout = duration + config.runtime.startup_timeout_s + REALTIME_GRACE_S
+    try:
+        proc = subprocess.run(cmd, check=False, stdin=subprocess.DEVNULL, capture_output=True, text=True, env=env,
+                              timeout=timeout, cwd=workdir)
+    except subprocess.TimeoutExpired:
+        raise RuntimeFault(f"{cond.name}: fleet-controller did not end within {timeout:g} s") from None
+    last = (proc.stderr.strip().splitlines() or [""])[-1]
+    jitter = config.network.downlink.jitter_ms
+    if proc.returncode == 2:
+        raise ConfigError(str(cfg_path), f"fleet-controller rejected the run: {last}")
+    if proc.returncode != 0:
+        fault = f"fleet-controller exit {proc.returncode}: {last}"
+        return _row(cond, MODE_REALTIME, duration, None, np.empty(0), None, None, 0.0, jitter, fault), None
+    summary_file = summary_path_for(log_path)
+    summary = json.loads(summary_file.read_text()) if summary_file.exists() else json.loads(proc.stdout)
+    delays, saturated = _log_link_stats(log_path, config)
+    summary["law"] = cond.law
+    summary["stress"] = _stress_info(cond, jitter)
+    summary_file.write_text(json.dumps(json_ready(summary), indent=2) + "\n")
+    row = _row(cond, MODE_REALTIME, duration, summary, delays, summary.get("delivery_ratio"), saturated,
+               float(summary.get("compute_s") or 0.0), jitter)
+    return row, summary
+
+
+# ------------------------------------------------------------------ the sweep
+
+
+@dataclass
+class SweepResult:
+    """Rows (grid order), per-run summaries (None for a run that never started), wall time [s]."""
+
+    sweep: Sweep
+    rows: list[dict[str, Any]]
+    summaries: list[dict[str, Any] | None]
+    wall_s: float
+    jobs: int
+    conditions: list[Condition] = field(default_factory=list)
+
+
+def _pool_context():
+    try:
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["fleet.stress"])  # workers fork from a process with it imported
+        return ctx
+    except ValueError:  # pragma: no cover - no forkserver on this platform
+        return multiprocessing.get_context("spawn")
+
+
+def run_sweep(sweep: Sweep, jobs: int = 1, on_done: Callable[[int, dict[str, Any]], None] | None = None,
+              workdir: Path | None = None) -> SweepResult:
+    """Run every condition of ``sweep``.
+
+    Virtual time: ``jobs`` worker processes (``concurrent.futures.ProcessPoolExecutor``; 1 runs
+    in this process); rows are returned in grid order whatever the completion order. Real
+    time (``sweep.realtime``): one run after the other (``jobs`` is ignored), each the
+    fleet-controller process, with its files in ``workdir``. ``on_done(index, row)`` is called
+    as each run ends (for a progress bar).
+    """
+    sweep.check()
+    conds = sweep.conditions()
+    path = str(Path(sweep.config_path).resolve())
+    rows: list[dict[str, Any] | None] = [None] * len(conds)
+    summaries: list[dict[str, Any] | None] = [None] * len(conds)
+    start = time.perf_counter()
+    if sweep.realtime:
+        if workdir is None:
+            raise ValueError("a real-time sweep needs a workdir for its configurations and logs")
+        jobs = 1
+        for i, cond in enumerate(conds):
+            rows[i], summaries[i] = run_realtime_condition(path, cond, sweep.duration_s, workdir)
+            if on_done:
+                on_done(i, rows[i])
+    elif jobs <= 1 or len(conds) == 1:
+        jobs = 1
+        for i, cond in enumerate(conds):
+            rows[i], summaries[i] = run_condition(path, cond, sweep.duration_s)
+            if on_done:
+                on_done(i, rows[i])
+    else:
+        jobs = min(jobs, len(conds))
+        with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=_pool_context()) as pool:
+            futures = {pool.submit(_run_job, (path, cond, sweep.duration_s)): i for i, cond in enumerate(conds)}
+            try:
+                for fut in cf.as_completed(futures):
+                    i = futures[fut]
+                    rows[i], summaries[i] = fut.result()
+                    if on_done:
+                        on_done(i, rows[i])
+            except BaseException:
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
+    return SweepResult(sweep, rows, summaries, time.perf_counter() - start, jobs, conds)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------ reductions
+
+
+def _failed(row: Mapping[str, Any], keys: Sequence[str] = VIOLATION_KEYS) -> bool:
+    """A run that violated one of ``keys``, or never started (a fault counts against the law)."""
+    if row.get("fault"):
+        return True
+    return any(row[f"violation_{k}"] for k in keys)
+
+
+def _median(values: Iterable[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.median(vals)) if vals else None
+
+
+def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One cell per condition (law, jitter, loss, latency), over seeds, in table order.
+
+    ``violation_rate``: share of seeds with any violation (or a fault); ``ppc_violation_rate``
+    the same for the distance bounds (eq. 22) alone; ``kinds``: the bounds violated in some
+    seed; medians and the minimum of the worst margin over seeds.
+    """
+    groups: dict[tuple, list[Mapping[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row["law"], row["jitter_ms"], row["loss"], row["latency_ms"]), []).append(row)
+    cells = []
+    for (law, jitter, loss, latency), group in groups.items():
+        n = len(group)
+        margins = [r["worst_margin"] for r in group if r["worst_margin"] is not None]
+        cells.append({
+            "law": law, "jitter_ms": jitter, "loss": loss, "latency_ms": latency, "runs": n,
+            "violations": sum(_failed(r) for r in group),
+            "violation_rate": sum(_failed(r) for r in group) / n,
+            "ppc_violation_rate": sum(_failed(r, ("ppc",)) for r in group) / n,
+            "kinds": [k for k in VIOLATION_KEYS if any(r[f"violation_{k}"] for r in group)],
+            "faults": sum(bool(r.get("fault")) for r in group),
+            "worst_margin_median": _median(margins),
+            "worst_margin_min": min(margins) if margins else None,
+            "final_error_max_median": _median(r["final_error_max"] for r in group),
+            "settling_time_s_median": _median(r["settling_time_s"] for r in group),
+            "delivery_ratio_median": _median(r["delivery_ratio"] for r in group),
+            "delay_p99_ms_median": _median(r["delay_p99_ms"] for r in group),
+            "saturated_fraction_median": _median(r["saturated_fraction"] for r in group),
+        })
+    return cells
+
+
+def frontier(cells: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Per law, jitter and loss: the largest latency the law holds every bound at.
+
+    ``holds_up_to_ms``: the largest tested latency L such that no seed violates any bound at
+    any tested latency <= L (None: it fails already at the smallest). ``first_violation_ms``:
+    the smallest tested latency where some seed violates a bound (None: none in the grid);
+    the true threshold lies between the two. ``clean_above_ms``: tested latencies above the
+    first violation where no seed failed (a non-monotone response). ``ppc_*``: the same for
+    the distance bounds (eq. 22) alone. ``majority_*``: the same with "most seeds hold"
+    (violation rate below 1/2) instead of "every seed holds".
+    """
+    lines: dict[tuple, list[Mapping[str, Any]]] = {}
+    for c in cells:
+        lines.setdefault((c["law"], c["jitter_ms"], c["loss"]), []).append(c)
+    out = []
+    for (law, jitter, loss), group in lines.items():
+        group = sorted(group, key=lambda c: c["latency_ms"])
+        entry: dict[str, Any] = {"law": law, "jitter_ms": jitter, "loss": loss,
+                                 "latencies_ms": [c["latency_ms"] for c in group]}
+        for prefix, rate, limit in (("", "violation_rate", 0.0), ("ppc_", "ppc_violation_rate", 0.0),
+                                    ("majority_", "violation_rate", 0.5)):
+            def fails(c, rate=rate, limit=limit):
+                return c[rate] > 0 if limit == 0 else c[rate] >= limit
+
+            holds = first = None
+            for c in group:
+                if fails(c):
+                    first = c["latency_ms"]
+                    break
+                holds = c["latency_ms"]
+            entry[f"{prefix}holds_up_to_ms"] = holds
+            entry[f"{prefix}first_violation_ms"] = first
+            entry[f"{prefix}clean_above_ms"] = ([c["latency_ms"] for c in group
+                                                 if first is not None and c["latency_ms"] > first and not fails(c)])
+        out.append(entry)
+    return out
+
+
+# ------------------------------------------------------------------ files
+
+
+def _csv_value(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path:
+    """``results.csv``: :data:`COLUMNS`, booleans as true/false, missing values empty."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    for row in rows:
+        w.writerow([_csv_value(row.get(c)) for c in COLUMNS])
+    Path(path).write_text(buf.getvalue())
+    return Path(path)
+
+
+def write_json(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path:
+    """``results.json``: a list of row objects with the keys of :data:`COLUMNS`."""
+    Path(path).write_text(json.dumps([{c: row.get(c) for c in COLUMNS} for row in json_ready(list(rows))],
+                                     indent=1) + "\n")
+    return Path(path)
+
+
+def _panels(cells: Sequence[Mapping[str, Any]]) -> list[tuple[str, float | None]]:
+    return list(dict.fromkeys((c["law"], c["jitter_ms"]) for c in cells))
+
+
+def _panel_title(law: str, jitter: float | None, several_jitters: bool) -> str:
+    return f"{law}, jitter {jitter:g} ms" if several_jitters and jitter is not None else law
+
+
+def _fmt_margin(x: float | None) -> str:
+    """A margin in at most five characters: 0.43, -2.13, -350, -1.3e3."""
+    if x is None:
+        return "-"
+    if abs(x) < 10:
+        return f"{x:.2f}"
+    if abs(x) < 1e3:
+        return f"{x:.0f}"
+    exp = math.floor(math.log10(abs(x)))
+    return f"{x / 10**exp:.1f}e{exp}"
+
+
+def write_figures(out: Path, cells: Sequence[Mapping[str, Any]], front: Sequence[Mapping[str, Any]],
+                  title: str, heatmap_name: str = "heatmaps.png", frontier_name: str = "frontier.png",
+                  dpi: int = DPI) -> list[Path]:
+    """``heatmaps.png`` (rows: median worst margin, violation rate; one column per law) and
+    ``frontier.png`` (holds-up-to latency vs loss, one line per law)."""
+    out = Path(out)
+    panels = _panels(cells)
+    several = len({j for _, j in panels}) > 1
+    lat = sorted({c["latency_ms"] for c in cells})
+    loss = sorted({c["loss"] for c in cells})
+    ncols = len(panels)
+    fig, axes = plt.subplots(2, ncols, figsize=(0.75 * len(lat) * ncols + 2.4, 1.9 + 0.95 * len(loss) * 2),
+                             squeeze=False, constrained_layout=True)
+    norm = TwoSlopeNorm(vmin=-1.0, vcenter=0.0, vmax=1.0)
+    for col, (law, jit) in enumerate(panels):
+        margin = np.full((len(loss), len(lat)), np.nan)
+        rate = np.full((len(loss), len(lat)), np.nan)
+        counts: dict[tuple[int, int], str] = {}
+        labels: dict[tuple[int, int], str] = {}
+        for c in cells:
+            if (c["law"], c["jitter_ms"]) != (law, jit):
+                continue
+            i, j = loss.index(c["loss"]), lat.index(c["latency_ms"])
+            m = c["worst_margin_median"]
+            margin[i, j] = np.nan if m is None else m
+            labels[i, j] = _fmt_margin(m)
+            rate[i, j] = c["violation_rate"]
+            counts[i, j] = f"{c['violations']}/{c['runs']}"
+        ax_m, ax_v = axes[0, col], axes[1, col]
+        im_m = ax_m.imshow(np.clip(margin, -1, 1), cmap="RdYlGn", norm=norm, origin="lower", aspect="auto")
+        im_v = ax_v.imshow(rate, cmap="Reds", vmin=0.0, vmax=1.0, origin="lower", aspect="auto")
+        for (i, j), text in labels.items():
+            ax_m.text(j, i, text, ha="center", va="center", fontsize=7)
+        for (i, j), text in counts.items():
+            ax_v.text(j, i, text, ha="center", va="center", fontsize=7,
+                      color="white" if rate[i, j] > 0.6 else "black")
+        name = _panel_title(law, jit, several)
+        ax_m.set_title(f"{name}\nworst margin (median over seeds)", fontsize=9)
+        ax_v.set_title(f"{name}\nruns violating a bound", fontsize=9)
+        for ax in (ax_m, ax_v):
+            ax.set_xticks(range(len(lat)), [f"{x:g}" for x in lat], fontsize=8)
+            ax.set_yticks(range(len(loss)), [f"{x:g}" for x in loss], fontsize=8)
+            ax.set_xlabel("one-way latency [ms]", fontsize=8)
+            ax.set_ylabel("loss", fontsize=8)
+        if col == ncols - 1:
+            fig.colorbar(im_m, ax=ax_m, shrink=0.9, label="margin (clipped to ±1)")
+            fig.colorbar(im_v, ax=ax_v, shrink=0.9, label="violation rate")
+    fig.suptitle(title, fontsize=10)
+    written = [out / heatmap_name]
+    fig.savefig(written[0], dpi=dpi)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), constrained_layout=True)
+    lines = list(dict.fromkeys((f["law"], f["jitter_ms"]) for f in front))
+    top = max(lat)
+    for k, (law, jit) in enumerate(lines):
+        pts = sorted((f for f in front if (f["law"], f["jitter_ms"]) == (law, jit)), key=lambda f: f["loss"])
+        x = np.array([f["loss"] for f in pts])
+        holds = np.array([np.nan if f["holds_up_to_ms"] is None else f["holds_up_to_ms"] for f in pts])
+        fails = np.array([np.nan if f["first_violation_ms"] is None else f["first_violation_ms"] for f in pts])
+        color = f"C{k % 10}"
+        label = _panel_title(law, jit, several)
+        ax.plot(x, holds, "o-", color=color, label=f"{label}: holds up to")
+        ax.plot(x, fails, "x--", color=color, alpha=0.7, label=f"{label}: first violation")
+        most = np.array([np.nan if f["majority_holds_up_to_ms"] is None else f["majority_holds_up_to_ms"] for f in pts])
+        ax.plot(x, most, "s:", color=color, alpha=0.6, markersize=4, label=f"{label}: most seeds hold up to")
+        ax.fill_between(x, np.nan_to_num(holds, nan=0.0), np.where(np.isnan(fails), top, fails),
+                        color=color, alpha=0.12, linewidth=0)
+        clean = np.isnan(fails)
+        if clean.any():
+            ax.plot(x[clean], np.full(clean.sum(), top), "^", color=color, markersize=9,
+                    label=f"{label}: no violation up to {top:g} ms")
+    ax.set_xlabel("loss (both directions)")
+    ax.set_ylabel("one-way latency [ms]")
+    ax.set_ylim(bottom=0, top=top * 1.08 if top > 0 else 1)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(f"{title}: latency frontier (no violation in any seed)", fontsize=9)
+    written.append(out / frontier_name)
+    fig.savefig(written[1], dpi=dpi)
+    plt.close(fig)
+    return written
+
+
+def _ms(x: float | None) -> str:
+    return "-" if x is None else f"{x:g}"
+
+
+def _num(x: float | None, fmt: str = ".3g") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def _robot_model(config: FleetConfig) -> str:
+    rm = config.robot_model
+    name = config.raw.get("robot_model", "amigobot")
+    name = name if isinstance(name, str) else "custom"
+    return (f"{name} (v_max {rm.v_max:g} m/s, w_max {rm.w_max:.3g} rad/s, accel {rm.accel_v:g} m/s², "
+            f"watchdog {rm.watchdog_s:g} s)")
+
+
+def finding(front: Sequence[Mapping[str, Any]]) -> list[str]:
+    """One sentence per law and jitter: where it stops holding its bounds."""
+    out = []
+    for law, jit in dict.fromkeys((f["law"], f["jitter_ms"]) for f in front):
+        parts = []
+        for f in sorted((f for f in front if (f["law"], f["jitter_ms"]) == (law, jit)), key=lambda f: f["loss"]):
+            if f["first_violation_ms"] is None:
+                parts.append(f"loss {f['loss']:g}: no violation up to {max(f['latencies_ms']):g} ms")
+            elif f["holds_up_to_ms"] is None:
+                parts.append(f"loss {f['loss']:g}: violated already at {f['first_violation_ms']:g} ms")
+            else:
+                parts.append(f"loss {f['loss']:g}: holds up to {f['holds_up_to_ms']:g} ms, "
+                             f"first violation at {f['first_violation_ms']:g} ms")
+            most = f["majority_holds_up_to_ms"]
+            if f["first_violation_ms"] is not None and most != f["holds_up_to_ms"]:
+                parts[-1] += (" (most seeds: violated already at the lowest)" if most is None else
+                              f" (most seeds hold up to {most:g} ms)")
+        jtxt = "" if jit is None else f" (jitter {jit:g} ms)"
+        out.append(f"**{law}**{jtxt}: " + "; ".join(parts) + ".")
+    return out
+
+
+def write_report(path: Path, result: SweepResult, cells: Sequence[Mapping[str, Any]],
+                 front: Sequence[Mapping[str, Any]], config: FleetConfig,
+                 heatmap_href: str = "heatmaps.png", frontier_href: str = "frontier.png") -> Path:
+    """``report.md``: the grid, the frontier (sentence, table, figure), heat maps, every cell."""
+    sw = result.sweep
+    mode = MODE_REALTIME if sw.realtime else MODE_VIRTUAL
+    duration = config.duration_s if sw.duration_s is None else sw.duration_s
+    rows = result.rows
+    jit = sorted({r["jitter_ms"] for r in rows})
+    link = (f"latency = mean one-way delay on both downlink and uplink; jitter {', '.join(f'{j:g}' for j in jit)} ms "
+            f"(std, normal distribution truncated at 0{'' if sw.profile is None else ', or the profile’s'}); ")
+    if sw.burst is not None:
+        link += (f"loss = long-run Gilbert-Elliott loss rate on both directions, mean burst {sw.burst:g} packets "
+                 f"(r = {1 / sw.burst:.3g})")
+    else:
+        link += "loss = independent loss probability on both directions"
+    if sw.profile:
+        link += f"; starting from profile {sw.profile}"
+    if not sw.realtime:
+        link += ("; report phases: seeded random offsets from the ticks (a state waits 0 to 1 period for its tick, "
+                 "as in real time)" if sw.phase == "random" else
+                 "; report phases aligned (every state lands on a tick: the best case)")
+    lines = [
+        f"# fleet-stress: {config.name} ({'real time over Zenoh' if sw.realtime else 'virtual time'})",
+        "",
+        f"- configuration: `{sw.config_path}`; robot model {_robot_model(config)}; "
+        f"{config.rate_hz:g} Hz; {duration:g} s per run",
+        f"- grid: laws {', '.join(sw.laws)}; latency {', '.join(f'{x:g}' for x in sw.latencies_ms)} ms; "
+        f"loss {', '.join(f'{x:g}' for x in sw.losses)}; seeds 0..{sw.seeds - 1} "
+        f"(network.seed); {len(rows)} runs, mode `{mode}`",
+        f"- link: {link}",
+        f"- wall time {result.wall_s:.1f} s with {result.jobs} job(s)",
+        "- a run *violates* when any prescribed bound is crossed at some sample: distance (ppc, eq. 22), "
+        "collision or connectivity (eq. 14), or heading (theta_max beta_theta); a run that never "
+        "started counts as failing",
+        "",
+        "## Frontier",
+        "",
+        "The largest tested latency at which no seed violates any bound, at every tested latency up to it "
+        "(\"holds up to\"), and the first tested latency where some seed does: the threshold lies between.",
+        "",
+        *finding(front),
+        "",
+        "| law | jitter [ms] | loss | holds up to [ms] | first violation [ms] | distance bounds hold up to [ms] "
+        "| distance bounds first violated [ms] | most seeds hold up to [ms] | clean above the first violation [ms] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for f in front:
+        lines.append(f"| {f['law']} | {_ms(f['jitter_ms'])} | {f['loss']:g} | {_ms(f['holds_up_to_ms'])} | "
+                     f"{_ms(f['first_violation_ms'])} | {_ms(f['ppc_holds_up_to_ms'])} | "
+                     f"{_ms(f['ppc_first_violation_ms'])} | {_ms(f['majority_holds_up_to_ms'])} | "
+                     f"{', '.join(f'{x:g}' for x in f['clean_above_ms']) or '-'} |")
+    lines += [
+        "",
+        f"![frontier]({frontier_href})",
+        "",
+        "## Heat maps",
+        "",
+        "Top: worst normalised margin to the prescribed bounds over the run (median over seeds; 1 at zero "
+        "error, 0 on a bound, negative beyond; colours clipped to ±1). Bottom: runs violating a bound.",
+        "",
+        f"![heat maps]({heatmap_href})",
+        "",
+        "## Every condition",
+        "",
+        "| law | jitter [ms] | loss | latency [ms] | violating runs | bounds violated | worst margin median (min) "
+        "| final max abs(e) median [m] | settling median [s] | delivery median | delay p99 median [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        lines.append(
+            f"| {c['law']} | {_ms(c['jitter_ms'])} | {c['loss']:g} | {c['latency_ms']:g} | "
+            f"{c['violations']}/{c['runs']} | {', '.join(c['kinds']) or '-'}"
+            f"{' (+' + str(c['faults']) + ' faults)' if c['faults'] else ''} | "
+            f"{_fmt_margin(c['worst_margin_median'])} ({_fmt_margin(c['worst_margin_min'])}) | "
+            f"{_num(c['final_error_max_median'])} | {_num(c['settling_time_s_median'])} | "
+            f"{_num(c['delivery_ratio_median'], '.3f')} | {_num(c['delay_p99_ms_median'], '.1f')} |")
+    Path(path).write_text("\n".join(lines) + "\n")
+    return Path(path)
+
+
+def write_outputs(out: Path, result: SweepResult, config: FleetConfig, figures: bool = True,
+                  summaries: bool = True) -> dict[str, Path]:
+    """Every file of a sweep in ``out``: results.csv/json, sweep.json (the grid and wall time),
+    runs/NAME.summary.json per run, heatmaps.png, frontier.png, report.md."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cells = aggregate(result.rows)
+    front = frontier(cells)
+    paths = {"csv": write_csv(out / "results.csv", result.rows), "json": write_json(out / "results.json", result.rows)}
+    sweep = {k: v for k, v in asdict(result.sweep).items()}
+    meta = {"sweep": sweep, "runs": len(result.rows), "jobs": result.jobs, "wall_s": result.wall_s,
+            "cells": cells, "frontier": front}
+    (out / "sweep.json").write_text(json.dumps(json_ready(meta), indent=1) + "\n")
+    paths["sweep"] = out / "sweep.json"
+    if summaries:
+        runs = out / "runs"
+        runs.mkdir(exist_ok=True)
+        for cond, summary in zip(result.conditions, result.summaries, strict=True):
+            if summary is not None:
+                (runs / f"{cond.name}.summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if figures:
+        title = f"{config.name}, {'real time' if result.sweep.realtime else 'virtual time'}"
+        heat, front_png = write_figures(out, cells, front, title)
+        paths["heatmaps"], paths["frontier"] = heat, front_png
+    paths["report"] = write_report(out / "report.md", result, cells, front, config)
+    return paths

@@ -343,7 +343,7 @@ def _generate_params(value: Mapping) -> GenerateParams:
     seed = value.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError("formation.seed", "expected a non-negative integer", seed)
-    perturbation = _number(value.get("perturbation", 0.05 * spacing), "formation.perturbation", nonnegative=True)
+    perturbation = _number(value.get("perturbation", 0.01 * spacing), "formation.perturbation", nonnegative=True)
     if perturbation >= 0.25 * spacing:
         raise ConfigError("formation.perturbation", f"must be below spacing / 4 = {0.25 * spacing:g} m", perturbation)
     offset = _number(value.get("heading_offset", 0.1), "formation.heading_offset", nonnegative=True)

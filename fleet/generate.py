@@ -23,6 +23,12 @@ Initial poses (:func:`initial_positions`): the desired shape, centred on the ori
 uniform perturbation of at most ``perturbation`` metres per axis. Headings are set by the
 configuration once the law is known (``theta_id(0)`` plus a small offset, Assumption 1).
 
+Keep the perturbation small (the configuration's default is 1 % of the spacing). The law's
+gains grow with e(0) / (|e(0)| + mu): in sampled operation at 10 Hz with the AmigoBot's limits,
+fleet-sim --mode sampled keeps every bound for perturbations up to 2 % of a 1.5 m spacing
+(10 and 100 robots, both generators, 40 s) and diverges at 3 % (0.045 m) for 100 robots, while
+the continuous loop converges in every case.
+
 Everything is pure: a function of its arguments and one :class:`numpy.random.Generator`.
 """
 

@@ -76,7 +76,7 @@ def test_generated_config_validates_and_meets_assumption_1(kind, n):
     rel = poses[config.formation.edges[:, 0], :2] - poses[config.formation.edges[:, 1], :2]
     d0 = np.hypot(rel[:, 0], rel[:, 1])
     assert np.all((ppc.safe_distance < d0) & (d0 < ppc.sensing_range))
-    assert np.max(np.abs(d0 - config.formation.distances)) <= 2 * math.sqrt(2) * 0.05 * 1.5 + 1e-12
+    assert np.max(np.abs(d0 - config.formation.distances)) <= 2 * math.sqrt(2) * 0.01 * 1.5 + 1e-12
     # headings: theta_id(0) plus an offset of at most heading_offset (default 0.1 rad)
     out = build_law(config)(0.0, poses, config.v0(0.0), config.v0_dot(0.0))
     assert np.all(np.abs(out.theta_error) <= 0.1 + 1e-9)
@@ -146,3 +146,18 @@ def test_listed_formation_still_needs_robots():
     del raw["robots"]
     with pytest.raises(ConfigError, match=r"^robots: is required"):
         parse_config(raw)
+
+
+@pytest.mark.parametrize("kind", GENERATORS)
+def test_generated_defaults_keep_every_bound_in_a_sampled_run(kind):
+    """The default perturbation and heading offset suit the AmigoBot at 10 Hz (fleet-sim sampled)."""
+    from fleet.summary import summarize
+    from fleet.virtual import run_virtual
+
+    raw = generated(generate=kind, n=12, seed=3)
+    raw.pop("network", None)
+    config = parse_config(raw)
+    run = run_virtual(config, duration_s=15.0)
+    summary = summarize(config, config.controller.law, "sampled", run.trajectory, run.compute_s)
+    assert not any(summary["violations"].values()), summary["violations"]
+    assert max(map(abs, summary["final_error"])) < 0.05

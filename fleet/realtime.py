@@ -74,6 +74,7 @@ from fleet import wire
 from fleet.config import FleetConfig, parse_config
 from fleet.controller import ControllerCore, ControlOutput
 from fleet.errors import ConfigError, FleetError, RuntimeFault
+from fleet.idlist import format_id_list
 from fleet.recorder import LogContents, McapRecorder, read_messages
 from fleet.summary import json_ready, summarize, truth_trajectory
 from fleet.transport import (
@@ -359,34 +360,51 @@ def _values(a: np.ndarray) -> list:
 
 
 class AgentProcesses:
-    """The ``robot-agent`` processes of a run (one per robot), started and stopped together.
+    """The ``robot-agent`` processes of a run, started and stopped together.
+
+    One process per robot (``--id``), or, with ``robots_per_agent`` K > 1, one per group of K
+    consecutive robots of the list (``--ids``, one Zenoh session per process). ``procs`` maps
+    every robot id to its process (robots of a group share one).
 
     Agents run in their own process group, so a Ctrl-C in the terminal reaches the controller
     only and the controller stops them in order; ``--parent-pid`` makes each one stop its
-    robot and exit if the controller dies without doing so.
+    robots and exit if the controller dies without doing so.
     """
 
     def __init__(self, config_path: str | os.PathLike[str], robot_ids: Sequence[int], connect: str,
-                 parent_pid: int | None = None, python: str = sys.executable) -> None:
+                 parent_pid: int | None = None, python: str = sys.executable,
+                 robots_per_agent: int = 1) -> None:
+        if robots_per_agent < 1:
+            raise ValueError(f"robots_per_agent must be at least 1, got {robots_per_agent}")
         self.config_path = str(Path(config_path).resolve())
         self.robot_ids = tuple(robot_ids)
         self.connect = connect
         self.parent_pid = os.getpid() if parent_pid is None else parent_pid
         self.python = python
+        k = int(robots_per_agent)
+        self.groups = [self.robot_ids[i:i + k] for i in range(0, len(self.robot_ids), k)]
         self.procs: dict[int, subprocess.Popen] = {}
 
-    def command(self, robot_id: int) -> list[str]:
+    def command(self, robots: int | Sequence[int]) -> list[str]:
+        """The agent command line for one robot (``--id``) or a group (``--ids``)."""
+        group = (robots,) if isinstance(robots, int) else tuple(robots)
+        which = ["--id", str(group[0])] if len(group) == 1 else ["--ids", format_id_list(group)]
         return [self.python, "-m", "robot_agent.cli", "--config", self.config_path,
-                "--id", str(robot_id), "--connect", self.connect, "--parent-pid", str(self.parent_pid)]
+                *which, "--connect", self.connect, "--parent-pid", str(self.parent_pid)]
+
+    def _unique(self) -> list[subprocess.Popen]:
+        return list({id(p): p for p in self.procs.values()}.values())
 
     def start(self) -> dict[int, int]:
         """Spawn every agent; returns robot id -> pid."""
         env = dict(os.environ)
         root = str(Path(fleet.__file__).resolve().parents[1])  # so `-m robot_agent.cli` imports
         env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
-        for rid in self.robot_ids:
-            self.procs[rid] = subprocess.Popen(self.command(rid), stdin=subprocess.DEVNULL,
-                                               stdout=subprocess.DEVNULL, env=env, process_group=0)
+        for group in self.groups:
+            proc = subprocess.Popen(self.command(group), stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.DEVNULL, env=env, process_group=0)
+            for rid in group:
+                self.procs[rid] = proc
         return {rid: p.pid for rid, p in self.procs.items()}
 
     def exited(self) -> dict[int, int]:
@@ -402,7 +420,7 @@ class AgentProcesses:
 
         Returns robot id -> exit code (negative: killed by that signal).
         """
-        for p in self.procs.values():
+        for p in self._unique():
             if p.poll() is None:
                 try:
                     p.send_signal(signal.SIGTERM)
@@ -411,7 +429,7 @@ class AgentProcesses:
         deadline = time.monotonic() + grace_s
         while self.alive() and time.monotonic() < deadline:
             wait(0.02)
-        for p in self.procs.values():
+        for p in self._unique():
             if p.poll() is None:
                 p.kill()
         codes: dict[int, int | None] = {}
@@ -567,7 +585,7 @@ class RunOptions:
     log_path : the MCAP file.
     zenoh_conf : the session's configuration (endpoints already set).
     agent_connect : endpoint spawned agents connect to (None with spawn=False).
-    spawn : start one robot-agent per robot.
+    spawn : start robot-agent processes (one per robot, or per robots_per_agent robots).
     law : law name (None: the configuration's).
     status : show the live status line (only if stderr is a terminal).
     verbose : start and end lines on stderr.
@@ -582,6 +600,7 @@ class RunOptions:
     status: bool = True
     verbose: bool = True
     listen: tuple[str, ...] = ()
+    robots_per_agent: int = 1
 
 
 @dataclass
@@ -714,7 +733,8 @@ class RealtimeRun:
         with zenoh.open(opts.zenoh_conf) as session:
             with FleetSession(session, self.config.fleet_id, self.ids, self.queue, self.clock) as fs:
                 self.fs = fs
-                agents = AgentProcesses(self.config.source_path, self.ids, opts.agent_connect or "")
+                agents = AgentProcesses(self.config.source_path, self.ids, opts.agent_connect or "",
+                                        robots_per_agent=opts.robots_per_agent)
                 self.agents = agents if opts.spawn else None
                 try:
                     return self._run_agents()

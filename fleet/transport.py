@@ -159,8 +159,16 @@ def zenoh_config(
     return conf
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add ``--listen EP...``, ``--connect EP...`` and ``--zenoh-config FILE`` to ``parser``."""
+#: Session modes ``--zenoh-mode`` accepts. ``client`` is for sessions that reach the others only
+#: through a ``fleet-router``: a router always forwards to and from its clients, whereas between
+#: two peers it forwards only while gossip shows they are not connected to each other (and this
+#: project turns gossip off).
+SESSION_MODES = ("peer", "client")
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, mode: bool = True) -> argparse.ArgumentParser:
+    """Add ``--listen EP...``, ``--connect EP...``, ``--zenoh-config FILE`` and (unless ``mode`` is
+    false) ``--zenoh-mode peer|client`` to ``parser``."""
     group = parser.add_argument_group("zenoh")
     group.add_argument("--listen", "-l", metavar="EP", nargs="+", action="extend", default=[],
                        help="Zenoh endpoint(s) to listen on, e.g. tcp/0.0.0.0:7447")
@@ -168,13 +176,25 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                        help="Zenoh endpoint(s) to connect to, e.g. tcp/192.168.1.10:7447")
     group.add_argument("--zenoh-config", metavar="FILE", default=None,
                        help="Zenoh JSON5 configuration file (TLS, authentication, ...)")
+    if mode:
+        group.add_argument("--zenoh-mode", choices=SESSION_MODES, default=None,
+                           help="Zenoh session mode (default: the configuration's, else peer); "
+                                "client when connecting through a fleet-router")
     return parser
+
+
+def apply_mode(conf: zenoh.Config, mode: str | None) -> zenoh.Config:
+    """Set the session mode from ``--zenoh-mode`` (over the file, the config block and the default)."""
+    if mode is not None:
+        _insert(conf, "mode", mode, "--zenoh-mode")
+    return conf
 
 
 def zenoh_config_from_args(args: argparse.Namespace, extra: Mapping[str, Any] | None = None) -> zenoh.Config:
     """:func:`zenoh_config` from the options added by :func:`add_zenoh_args`."""
-    return zenoh_config(listen=args.listen, connect=args.connect, extra=extra,
+    conf = zenoh_config(listen=args.listen, connect=args.connect, extra=extra,
                         config_file=args.zenoh_config)
+    return apply_mode(conf, getattr(args, "zenoh_mode", None))
 
 
 def has_endpoints(conf: zenoh.Config) -> bool:

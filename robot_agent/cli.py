@@ -1,14 +1,16 @@
-"""``robot-agent``: one emulated AmigoBot (firmware + Wi-Fi link) as its own process, over Zenoh.
+"""``robot-agent``: emulated AmigoBots (firmware + Wi-Fi link), one or many per process, over Zenoh.
 
 ::
 
-    robot-agent --config FILE --id ID [--connect EP ...] [--listen EP ...]
+    robot-agent --config FILE (--id ID | --ids LIST) [--connect EP ...] [--listen EP ...]
                 [--zenoh-config FILE] [--parent-pid PID] [--verbose]
 
 The process is a thin shell around :class:`robot_agent.core.AgentCore` (pure logic, explicit
 time): Zenoh callbacks only stamp and enqueue samples; one loop feeds them to the core with
 their receive times, advances the core to the wall clock and publishes what it returns. The
-loop serves a list of cores over one session, so several robots can share a process.
+loop serves a list of cores over one session, so several robots can share a process:
+``--ids 1-50`` (or ``1,3,5-7``) runs one core per robot, each with its own key expressions,
+liveliness token, firmware and link models (seeded per robot id, as in separate processes).
 
 It stops its robot and exits 0 on SIGINT/SIGTERM, and also when ``--parent-pid`` is given and
 that process has gone (a controller killed with SIGKILL leaves no agent running). Exit 2: bad
@@ -31,6 +33,7 @@ import zenoh
 from fleet import wire
 from fleet.config import load_config
 from fleet.errors import ConfigError, FleetError
+from fleet.idlist import format_id_list, parse_id_list
 from fleet.transport import (
     Clock,
     SampleQueue,
@@ -55,16 +58,28 @@ TAG_ESTOP = "estop"
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="robot-agent",
-        description="One emulated AmigoBot (firmware and Wi-Fi link) driven over Zenoh.",
+        description="Emulated AmigoBots (firmware and Wi-Fi link) driven over Zenoh: one per "
+                    "process (--id), or several on one session (--ids).",
     )
     parser.add_argument("--config", required=True, metavar="FILE", help="fleet configuration (YAML)")
-    parser.add_argument("--id", required=True, type=int, metavar="ID", help="robot id in the configuration")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--id", type=int, metavar="ID", help="robot id in the configuration")
+    which.add_argument("--ids", type=_id_list, metavar="LIST",
+                       help="several robots in this process, one Zenoh session: ids and inclusive "
+                            "ranges, comma-separated, e.g. 1-50 or 1,3,5-7")
     parser.add_argument("--parent-pid", type=int, default=None, metavar="PID",
                         help="exit (after stopping the robot) when this process is gone")
     parser.add_argument("--verbose", "-v", action="store_true",
                         help="print a start line and the counters at exit on stderr")
     add_zenoh_args(parser)
     return parser
+
+
+def _id_list(text: str) -> tuple[int, ...]:
+    try:
+        return parse_id_list(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 # --------------------------------------------------------------------------- stop conditions
@@ -261,9 +276,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     install_signal_handlers(stop)
     parent_gone = parent_watch(args.parent_pid)
     clock = WallClock()
+    ids = (args.id,) if args.id is not None else args.ids
     try:
         config = load_config(args.config)
-        core = build_core(config, args.id, clock.now())
+        unknown = [rid for rid in ids if rid not in config.robot_ids]
+        if unknown and args.ids is not None:
+            raise ConfigError("--ids", f"no robots {format_id_list(unknown)} in the configuration "
+                                       f"(ids: {format_id_list(config.robot_ids)})")
+        start = clock.now()
+        cores = {rid: build_core(config, rid, start) for rid in ids}
         conf = zenoh_config_from_args(args, extra=config.zenoh)
     except ConfigError as exc:
         return _fail(2, str(exc))
@@ -272,9 +293,9 @@ def main(argv: Sequence[str] | None = None) -> int:
               "this agent can reach nobody", file=sys.stderr)
     try:
         with zenoh.open(conf) as session:
-            with AgentLoop(session, config.fleet_id, {args.id: core}, clock) as loop:
+            with AgentLoop(session, config.fleet_id, cores, clock) as loop:
                 if args.verbose:
-                    print(f"robot-agent: robot {args.id} of fleet {config.fleet_id!r} up "
+                    print(f"robot-agent: {_robots_text(ids)} of fleet {config.fleet_id!r} up "
                           f"(pid {os.getpid()})", file=sys.stderr, flush=True)
                 loop.run(stop, parent_gone)
     except zenoh.ZError as exc:
@@ -282,9 +303,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FleetError as exc:
         return _fail(3, str(exc))
     if args.verbose:
-        print(f"robot-agent: robot {args.id} stopped ({stop.reason}); counters {core.counters}",
-              file=sys.stderr, flush=True)
+        for rid, core in cores.items():
+            print(f"robot-agent: robot {rid} stopped ({stop.reason}); counters {core.counters}",
+                  file=sys.stderr, flush=True)
     return 0
+
+
+def _robots_text(ids: Sequence[int]) -> str:
+    return f"robot {ids[0]}" if len(ids) == 1 else f"robots {format_id_list(ids)}"
 
 
 if __name__ == "__main__":

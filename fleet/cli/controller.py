@@ -3,7 +3,14 @@
 ::
 
     fleet-controller --config FILE [--duration S] [--log PATH] [--law NAME] [--no-spawn]
-                     [--quiet] [--listen EP ...] [--connect EP ...] [--zenoh-config FILE]
+                     [--robots-per-agent K] [--quiet] [--listen EP ...] [--connect EP ...]
+                     [--zenoh-mode peer|client] [--zenoh-config FILE]
+
+Agents on other hosts: ``--no-spawn --listen tcp/0.0.0.0:7447`` and, on each robot host,
+``robot-agent --config FILE --ids ... --connect tcp/CONTROLLER:7447``; or everyone
+``--connect tcp/ROUTER:7447 --zenoh-mode client`` to a ``fleet-router``. With ``--no-spawn`` an endpoint other hosts can reach is
+required (``--listen``, ``--connect``, ``runtime.listen``, the ``zenoh`` block or a Zenoh
+configuration file): exit 2 otherwise.
 
 Validates everything first (configuration, flags, log path template, Zenoh settings: exit 2
 with one line naming the field, nothing started), then hands over to
@@ -38,7 +45,7 @@ from fleet.realtime import (
     install_signal_handlers,
     resolve_log_path,
 )
-from fleet.transport import add_zenoh_args, zenoh_config
+from fleet.transport import add_zenoh_args, apply_mode, zenoh_config
 
 PROG = "fleet-controller"
 
@@ -60,6 +67,16 @@ def _positive(text: str) -> float:
     return value
 
 
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog=PROG,
@@ -77,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"control law, one of {', '.join(LAWS)} (default: controller.law)")
     parser.add_argument("--no-spawn", action="store_true",
                         help="do not start agents; wait for agents started elsewhere to connect")
+    parser.add_argument("--robots-per-agent", type=_count, default=1, metavar="K",
+                        help="spawn one robot-agent process per K robots (one Zenoh session each; "
+                             "default 1: one process per robot)")
     parser.add_argument("--quiet", "-q", action="store_true",
                         help="no live status line and no progress lines on stderr")
     add_zenoh_args(parser)
@@ -100,11 +120,17 @@ def prepare(args: argparse.Namespace) -> tuple:
     duration = args.duration if args.duration is not None else config.duration_s
     log_path = resolve_log_path(config.logging_mcap, config.name, args.log)
     listen = list(args.listen) or list(config.runtime.listen)
-    if not listen and args.zenoh_config is None and "listen" not in config.zenoh:
+    configured = args.zenoh_config is not None or "listen" in config.zenoh or "connect" in config.zenoh
+    if args.no_spawn and not listen and not args.connect and not configured:
+        raise ConfigError("--listen", "with --no-spawn the agents run elsewhere and need an endpoint to "
+                                      "reach: give --listen tcp/0.0.0.0:7447 (agents --connect "
+                                      "tcp/THIS_HOST:7447) or --connect tcp/ROUTER:7447")
+    if not listen and not args.no_spawn and args.zenoh_config is None and "listen" not in config.zenoh:
         with socket.socket() as s:  # a free loopback port for this run
             s.bind(("127.0.0.1", 0))
             listen = [f"tcp/127.0.0.1:{s.getsockname()[1]}"]
     conf = zenoh_config(listen=listen, connect=args.connect, extra=config.zenoh, config_file=args.zenoh_config)
+    apply_mode(conf, args.zenoh_mode)
     endpoints = _listen_endpoints(conf)
     connect = None
     if not args.no_spawn:
@@ -114,7 +140,8 @@ def prepare(args: argparse.Namespace) -> tuple:
         connect = agent_endpoint(endpoints[0])
     options = RunOptions(duration_s=float(duration), log_path=log_path, zenoh_conf=conf,
                          agent_connect=connect, spawn=not args.no_spawn, law=args.law,
-                         status=not args.quiet, verbose=not args.quiet, listen=tuple(endpoints))
+                         status=not args.quiet, verbose=not args.quiet, listen=tuple(endpoints),
+                         robots_per_agent=args.robots_per_agent)
     return config, options
 
 

@@ -42,9 +42,10 @@ Laws
 ----
 :func:`law_variant` maps the name in the ``law`` column to a :class:`LawVariant`: the base
 law the controller runs plus an optional change to the configuration. The laws of
-:data:`fleet.config.LAWS` are their own variants. ``fixed_time_ppc+compensation`` is reserved
-for the latency-compensated variant: it plugs in with :func:`register_law` (at import of a
-module this one imports, so pool workers know it too).
+:data:`fleet.config.LAWS` are their own variants; ``fixed_time_ppc+compensation`` is the
+paper's law with ``controller.latency_compensation`` switched on
+(:func:`fleet.compensation.compensation_overrides`). More variants plug in with
+:func:`register_law` (at import of a module this one imports, so pool workers know them too).
 
 Determinism
 -----------
@@ -84,6 +85,7 @@ from emulator.link import NetworkParams
 from emulator.seeding import REPORT_PHASE, make_rng
 
 from . import wire
+from .compensation import compensation_overrides
 from .config import LAWS, FleetConfig, load_config, parse_config
 from .errors import ConfigError, FleetError, RuntimeFault
 from .figures import DPI
@@ -155,10 +157,10 @@ class LawVariant:
 
 
 #: Names kept for variants that are not implemented yet, with what they will be.
-RESERVED_LAWS = {
-    "fixed_time_ppc+compensation": "the latency-compensated variant of fixed_time_ppc (not available yet)",
-}
+RESERVED_LAWS: dict[str, str] = {}
 _LAWS: dict[str, LawVariant] = {name: LawVariant(name, name) for name in LAWS}
+_LAWS["fixed_time_ppc+compensation"] = LawVariant("fixed_time_ppc+compensation", "fixed_time_ppc",
+                                                  compensation_overrides)
 
 
 def register_law(variant: LawVariant) -> None:
@@ -786,10 +788,12 @@ def write_figures(out: Path, cells: Sequence[Mapping[str, Any]], front: Sequence
         fails = np.array([np.nan if f["first_violation_ms"] is None else f["first_violation_ms"] for f in pts])
         color = f"C{k % 10}"
         label = _panel_title(law, jit, several)
-        ax.plot(x, holds, "o-", color=color, label=f"{label}: holds up to")
-        ax.plot(x, fails, "x--", color=color, alpha=0.7, label=f"{label}: first violation")
         most = np.array([np.nan if f["majority_holds_up_to_ms"] is None else f["majority_holds_up_to_ms"] for f in pts])
-        ax.plot(x, most, "s:", color=color, alpha=0.6, markersize=4, label=f"{label}: most seeds hold up to")
+        for y, style, alpha, what in ((holds, "o-", 1.0, "holds up to"), (fails, "x--", 0.7, "first violation"),
+                                      (most, "s:", 0.6, "most seeds hold up to")):
+            if np.isfinite(y).any() and not (what == "most seeds hold up to" and np.array_equal(y, holds, equal_nan=True)):
+                ax.plot(x, y, style, color=color, alpha=alpha, markersize=4 if what.startswith("most") else 6,
+                        label=f"{label}: {what}")
         ax.fill_between(x, np.nan_to_num(holds, nan=0.0), np.where(np.isnan(fails), top, fails),
                         color=color, alpha=0.12, linewidth=0)
         clean = np.isnan(fails)

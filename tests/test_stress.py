@@ -113,9 +113,14 @@ def test_frontier_brackets_the_threshold_and_reports_a_non_monotone_response():
     assert f[0]["majority_holds_up_to_ms"] == 50
 
 
-def test_law_variants_plug_in_and_the_compensation_name_is_reserved(monkeypatch):
-    with pytest.raises(ConfigError, match="reserved"):
-        stress.law_variant("fixed_time_ppc+compensation")
+def test_law_variants_plug_in_and_reserved_names_say_so(monkeypatch):
+    comp = stress.law_variant("fixed_time_ppc+compensation")
+    assert comp.base == "fixed_time_ppc"
+    config = stress._load(LAB).with_overrides(**comp.config_overrides(stress._load(LAB).raw))
+    assert config.controller.latency_compensation.enabled
+    monkeypatch.setitem(stress.RESERVED_LAWS, "fixed_time_ppc+later", "a later variant")
+    with pytest.raises(ConfigError, match="^--law: fixed_time_ppc\\+later is reserved for a later variant"):
+        stress.law_variant("fixed_time_ppc+later")
     monkeypatch.setitem(stress._LAWS, "fixed_time_ppc+test", stress.LawVariant("fixed_time_ppc+test", "fixed_time_ppc"))
     row, summary = stress.run_condition(LAB, stress.Condition("fixed_time_ppc+test", 0, 0, 0), 2.0)
     assert row["law"] == summary["law"] == "fixed_time_ppc+test"
@@ -217,7 +222,7 @@ def test_the_command_writes_figures_report_and_one_summary_per_run(sweeps):
     ["--latency-ms", "", "--loss", "0"],
     ["--latency-ms", "10", "--loss", " , "],
     ["--latency-ms", "10", "--loss", "0", "--law", "fixed_time_ppc,nope"],
-    ["--latency-ms", "10", "--loss", "0", "--law", "fixed_time_ppc+compensation"],
+    ["--latency-ms", "10", "--loss", "0", "--law", "fixed_time_ppc+nope"],
     ["--latency-ms", "ten", "--loss", "0"],
     ["--latency-ms", "10", "--loss", "0", "--seeds", "0"],
     ["--latency-ms", "10", "--loss", "0.9", "--burst", "4"],

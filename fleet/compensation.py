@@ -141,7 +141,7 @@ class CompensationParams:
 
     enabled: bool = False
     window: int = 31
-    max_horizon_s: float = 3.0
+    max_horizon_s: float = 5.0
     initial_downlink_ms: float | None = None
     fixed_downlink_ms: float | None = None
     min_lost_tol_ms: float = 5.0
@@ -273,7 +273,7 @@ def _run(params: FirmwareParams, s: FirmwareState, landings: list[tuple[float, S
     for ta, cmd in landings:
         if ta > t_end:
             break
-        s, _ = fw.receive_command(params, s, ta if ta > s.t else s.t, cmd.seq, cmd.v, cmd.w)
+        s, _ = fw.receive_command(params, s, max(s.t, ta), cmd.seq, cmd.v, cmd.w)
     return fw.advance(params, s, t_end)
 
 
@@ -299,7 +299,7 @@ def predict_state(params: FirmwareParams, start: FirmwareState, pending: list[Se
         if ta < start.t - lost_tol:
             lost += 1
             continue
-        landings.append((ta if ta > start.t else start.t, cmd))
+        landings.append((max(start.t, ta), cmd))
     return _run(params, start, landings, horizon), lost
 
 

@@ -18,8 +18,14 @@ from emulator.firmware import wrap_angle
 
 from . import wire
 from .barriers import EdgeBounds, edge_bounds
-from .compensation import CompensationInfo, DelayEstimator, SentCommand, firmware_state_of, predict_state, \
-    predictor_params
+from .compensation import (
+    CompensationInfo,
+    DelayEstimator,
+    SentCommand,
+    firmware_state_of,
+    predict_state,
+    predictor_params,
+)
 from .config import FleetConfig
 from .errors import ConfigError, WireError
 from .laws import DistanceBaseline, FixedTimePPC, Graph, LawOutput

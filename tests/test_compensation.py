@@ -246,3 +246,34 @@ def test_safety_interventions_are_reported_per_tick(lab):
     assert active, "a 0.95 threshold guards every edge off its desired distance"
     for out in active:
         assert np.all(np.abs(out.v) <= np.abs(out.law.v) + 1e-12)
+
+
+# ------------------------------------------------------------------ fleet-stress, side by side
+
+
+def test_fleet_stress_runs_both_laws_and_draws_both_frontiers(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from fleet.cli.stress import main
+
+    legends = {}
+    save = matplotlib.figure.Figure.savefig
+
+    def spy(fig, path, *args, **kwargs):
+        legends[str(path).rsplit("/", 1)[-1]] = [t.get_text() for ax in fig.axes if ax.get_legend()
+                                                 for t in ax.get_legend().get_texts()]
+        return save(fig, path, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", spy)
+    out = tmp_path / "sweep"
+    assert main(["--config", str(LAB_CONFIG), "--law", f"fixed_time_ppc,{COMPENSATED}", "--latency-ms", "0,300",
+                 "--loss", "0.1", "--seeds", "1", "--duration", "12", "--jobs", "1", "--out", str(out),
+                 "--quiet"]) == 0
+    rows = __import__("json").loads((out / "results.json").read_text())
+    by_law = {(r["law"], r["latency_ms"]): r for r in rows}
+    assert {law for law, _ in by_law} == {"fixed_time_ppc", COMPENSATED}
+    assert by_law["fixed_time_ppc", 300.0]["violation_any"]
+    assert not by_law[COMPENSATED, 300.0]["violation_any"]
+    labels = " | ".join(legends["frontier.png"])
+    assert "fixed_time_ppc:" in labels and f"{COMPENSATED}:" in labels
+    assert (out / "frontier.png").stat().st_size > 0

@@ -123,7 +123,8 @@ def triangulated_grid(n: int, spacing: float) -> GeneratedShape:
 
     Every edge has length ``spacing``; every new vertex is joined to two earlier lattice
     neighbours that are lattice neighbours of each other, so the three form an equilateral
-    triangle (the two need not be joined by an edge: type-1 needs only non-collinearity). Raises ValueError for n outside [2, MAX_ROBOTS] or a non-positive spacing.
+    triangle (the two need not be joined by an edge: type-1 needs only non-collinearity).
+    Raises ValueError for n outside [2, MAX_ROBOTS] or a non-positive spacing.
     """
     _check_n(n)
     if not spacing > 0.0:

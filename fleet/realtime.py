@@ -747,7 +747,7 @@ class RealtimeRun:
             self.log.event(self.clock.now(), "agents_spawned", pids={str(k): v for k, v in pids.items()},
                            connect=self.options.agent_connect)
         where = ", ".join(self.options.listen) or "the configured endpoints"
-        self.say(f"{self.config.name}: waiting for robots {', '.join(map(str, self.ids))} "
+        self.say(f"{self.config.name}: waiting for robots {format_id_list(self.ids)} "
                  f"(listening on {where})")
         failure = self._wait_for_agents()
         if failure is not None:

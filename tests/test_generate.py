@@ -161,3 +161,9 @@ def test_generated_defaults_keep_every_bound_in_a_sampled_run(kind):
     summary = summarize(config, config.controller.law, "sampled", run.trajectory, run.compute_s)
     assert not any(summary["violations"].values()), summary["violations"]
     assert max(map(abs, summary["final_error"])) < 0.05
+
+
+def test_example_config_grid100_validates():
+    config = load_config("configs/grid100.yaml")
+    assert config.n == 100 and len(config.formation.edges_ids) == 197
+    assert config.formation.generated.kind == "triangulated_grid"

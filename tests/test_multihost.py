@@ -19,16 +19,15 @@ import secrets
 import signal
 import subprocess
 import sys
-import time
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 import yaml
 
+from fleet import wire
 from fleet.realtime import EVENTS_TOPIC, summary_path_for
 from fleet.recorder import read_messages
-from fleet import wire
 
 from conftest import REPO, lab_raw, unique_fleet_id, wait_until
 
@@ -73,7 +72,7 @@ class LabNetwork:
 
     def up(self) -> None:
         for ns, link, peer, root_ip, host_ip in zip(self.hosts, self.links, self.peers,
-                                                   self.controller_addr, self.host_addr):
+                                                   self.controller_addr, self.host_addr, strict=True):
             _ip("netns", "add", ns)
             self.created_ns.append(ns)
             _ip("link", "add", link, "type", "veth", "peer", "name", peer)
@@ -126,7 +125,8 @@ class Procs:
         self.env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [self.env.get("PYTHONPATH")])])
         self.env["PYTHONUNBUFFERED"] = "1"
 
-    def start(self, name: str, args: list[str], netns: str | None = None, stdout=subprocess.DEVNULL) -> subprocess.Popen:
+    def start(self, name: str, args: list[str], netns: str | None = None,
+              stdout=subprocess.DEVNULL) -> subprocess.Popen:
         cmd = [sys.executable, *args]
         if netns is not None:
             cmd = ["ip", "netns", "exec", netns, *cmd]  # ip execs the command: same pid

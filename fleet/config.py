@@ -42,6 +42,12 @@ __all__ = [
 ]
 
 LAWS = ("fixed_time_ppc", "distance_baseline")
+#: Longest run accepted [s] (11.6 days): beyond it tick counts overflow and runs never end.
+MAX_DURATION_S = 1e6
+#: Largest robot id: ids travel as signed 64-bit integers (fleet.wire.MAX_SEQ).
+MAX_ROBOT_ID = 2**63 - 1
+#: Points of [0, duration_s] at which the reference velocity must be finite.
+_V0_SAMPLES = 101
 AGENT_LOSS_POLICIES = ("stop", "continue")
 _ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -273,6 +279,8 @@ def _robots(value: Any) -> tuple[RobotSpec, ...]:
         rid = item["id"]
         if isinstance(rid, bool) or not isinstance(rid, int) or rid <= 0:
             raise ConfigError(f"{path}.id", "expected a positive integer", rid)
+        if rid > MAX_ROBOT_ID:
+            raise ConfigError(f"{path}.id", "expected at most 2**63 - 1 (a signed 64-bit integer on the wire)", rid)
         if rid in seen:
             raise ConfigError(f"{path}.id", f"duplicate robot id (also robots[{seen[rid]}])", rid)
         seen[rid] = k
@@ -524,6 +532,21 @@ def _reference_velocity(value: Any) -> tuple[Expression, Expression]:
     return out[0], out[1]
 
 
+def _check_reference_finite(reference: tuple[Expression, Expression], duration: float) -> None:
+    """v0(t) and dv0/dt finite over the whole run, not only at t = 0 (e.g. exp(1000*t))."""
+    for k, expression in enumerate(reference):
+        for t in np.linspace(0.0, duration, _V0_SAMPLES):
+            t = float(t)
+            try:
+                ok = math.isfinite(expression(t)) and math.isfinite(expression.rate(t))
+            except (ValueError, ZeroDivisionError, OverflowError):
+                ok = False
+            if not ok:
+                raise ConfigError(f"reference_velocity[{k}]",
+                                  f"{expression.text!r} or its derivative is not finite at t = {t:g} s "
+                                  f"(within duration_s = {duration:g} s)")
+
+
 def _runtime(value: Any) -> RuntimeConfig:
     value = _mapping(value if value is not None else {}, "runtime")
     _check_keys(value, ("listen", "startup_timeout_s", "on_agent_loss"), "runtime")
@@ -567,12 +590,19 @@ def parse_config(raw: Any, source_text: str = "", source_path: str = "") -> Flee
     if not _ID_PATTERN.match(fleet_id):
         raise ConfigError("fleet_id", "use letters, digits, '-' and '_' only (it is a Zenoh key chunk)", fleet_id)
     duration = _number(raw.get("duration_s", 65.0), "duration_s", positive=True)
+    if duration > MAX_DURATION_S:
+        raise ConfigError("duration_s", f"expected at most {MAX_DURATION_S:g} s", duration)
     rate = _number(raw.get("rate_hz", 10.0), "rate_hz", positive=True)
     if rate > 1000:
         raise ConfigError("rate_hz", "expected at most 1000 Hz", rate)
     robots, formation = _robots_and_formation(raw)
     robot_model = FirmwareParams.from_config(raw.get("robot_model", "amigobot"), "robot_model")
+    if 1.0 / rate >= robot_model.watchdog_s:
+        raise ConfigError("rate_hz", f"the command period 1/rate_hz = {1.0 / rate:g} s must be shorter than "
+                                     f"the robot's watchdog_s = {robot_model.watchdog_s:g} s (every robot "
+                                     f"would stop between commands)", rate)
     reference = _reference_velocity(raw.get("reference_velocity", [0.0, 0.0]))
+    _check_reference_finite(reference, duration)
     controller = _controller(raw.get("controller"), len(robots), formation)
     _check_assumption_1(robots, formation, controller.fixed_time_ppc)
     network = NetworkParams.from_config(raw.get("network"), "network")
@@ -607,14 +637,39 @@ def parse_config(raw: Any, source_text: str = "", source_path: str = "") -> Flee
     return config
 
 
+class _DuplicateKey(yaml.MarkedYAMLError):
+    """A mapping names the same key twice (PyYAML would silently keep the last)."""
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that rejects duplicate keys in a mapping (merge keys ``<<`` aside)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, int] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=deep)
+                try:
+                    first = seen.get(key)
+                except TypeError:  # unhashable: the base class reports it
+                    continue
+                if first is not None:
+                    raise _DuplicateKey(None, None, f"duplicate key {key!r} (first on line {first + 1})",
+                                        key_node.start_mark)
+                seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_config(path: str | Path) -> FleetConfig:
     """Read and validate a YAML configuration file.
 
     Raises
     ------
     ConfigError
-        for a missing or unreadable file, YAML syntax errors (with the line),
-        and every invalid field.
+        for a missing or unreadable file, YAML syntax errors and duplicate keys (with the
+        line), and every invalid field.
     """
     p = Path(path)
     try:
@@ -624,7 +679,11 @@ def load_config(path: str | Path) -> FleetConfig:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(str(path), f"cannot read: {exc}") from None
     try:
-        raw = yaml.safe_load(text)
+        raw = yaml.load(text, Loader=_StrictLoader)  # a SafeLoader subclass: no arbitrary objects
+    except _DuplicateKey as exc:
+        mark = exc.problem_mark
+        raise ConfigError(str(path), f"YAML error at line {mark.line + 1}, column {mark.column + 1}: "
+                                     f"{exc.problem}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown position"

@@ -144,6 +144,10 @@ def realise_distances(
     return None
 
 
+#: Singular values of R(p*) below this fraction of the largest are taken as zero.
+RANK_RTOL = 1e-4
+
+
 @dataclass(frozen=True)
 class FormationCheck:
     """Result of :func:`check_formation`: the realised desired shape and its rigidity rank."""
@@ -203,7 +207,12 @@ def check_formation(
     desired = realise_distances(n, edges, distances, guess, rng)
     if desired is None:
         raise RigidityProblem("the desired distances cannot be realised in the plane")
-    rank = int(np.linalg.matrix_rank(rigidity_matrix(desired, edges), tol=1e-8 * float(np.max(distances))))
+    # The realisation is a least-squares solution (residual < 1e-9 of scale^2), so a flat shape
+    # comes back flat only to about 1e-7 of its size: an absolute 1e-8 tolerance let collinear
+    # triangles such as d = [2, 1, 1] through with rank 3. Singular values below 1e-4 of the
+    # largest count as zero (such a shape is, at best, hopelessly ill-conditioned).
+    singular = np.linalg.svd(rigidity_matrix(desired, edges), compute_uv=False)
+    rank = int(np.sum(singular > RANK_RTOL * singular[0]))
     if rank != 2 * n - 3:
         raise RigidityProblem(
             f"the desired shape is not infinitesimally rigid: rank R(p*) = {rank}, expected {2 * n - 3}"

@@ -94,6 +94,7 @@ def zenoh_error_text(exc: BaseException) -> str:
     """A Zenoh error's message without Rust source locations or ``Str("...")`` wrappers."""
     text = re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", str(exc)).strip()
     text = re.sub(r'Str\("(.*?)"\)', r"\1", text)
+    text = re.sub(r'Json5Err\(Message \{ msg: "(.*?)", location: .*\}\)', r"\1", text)
     return text
 
 

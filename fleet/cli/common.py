@@ -10,6 +10,7 @@ import argparse
 import sys
 from typing import Callable, Sequence
 
+from ..config import MAX_DURATION_S
 from ..errors import ConfigError, RuntimeFault
 
 EXIT_OK = 0
@@ -53,7 +54,9 @@ def run(prog: str, body: Callable[[], int]) -> int:
         return 130
 
 
-def positive_float(flag: str) -> Callable[[str], float]:
+def positive_float(flag: str, maximum: float = MAX_DURATION_S) -> Callable[[str], float]:
+    """An argparse type: a positive number of at most ``maximum`` (default: the longest run
+    duration a configuration accepts, :data:`fleet.config.MAX_DURATION_S`)."""
     def convert(text: str) -> float:
         try:
             value = float(text)
@@ -61,6 +64,8 @@ def positive_float(flag: str) -> Callable[[str], float]:
             raise argparse.ArgumentTypeError(f"{flag} expects a number, got {text!r}") from None
         if not (value > 0 and value < float("inf")):
             raise argparse.ArgumentTypeError(f"{flag} expects a positive finite number, got {text!r}")
+        if value > maximum:
+            raise argparse.ArgumentTypeError(f"{flag} expects at most {maximum:g}, got {text!r}")
         return value
 
     return convert

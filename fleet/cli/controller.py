@@ -35,7 +35,7 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
-from fleet.config import LAWS, load_config
+from fleet.config import LAWS, MAX_DURATION_S, load_config
 from fleet.errors import ConfigError
 from fleet.realtime import (
     RealtimeRun,
@@ -64,6 +64,8 @@ def _positive(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
     if not (value > 0.0 and value < float("inf")):
         raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    if value > MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_DURATION_S:g} s, got {text!r}")
     return value
 
 

@@ -112,9 +112,13 @@ MAX_WAIT_S = 0.1
 #: Guard band before a tick [s]: samples arriving this close to a tick wait until after it
 #: (their receive times are stamped in the callback anyway); the loop just sleeps to the tick.
 GUARD_S = 0.0015
-#: The log's open chunk is written right after a tick once this much time has passed [s], so
-#: compression never runs just before a tick (and a SIGKILL loses at most about this much).
+#: The log's open chunk is written right after a tick, at the last tick before this much time
+#: has passed since the previous write [s], so compression never runs just before a tick and a
+#: SIGKILL loses at most this much of the log.
 FLUSH_PERIOD_S = 1.0
+#: Rejected state payloads logged one by one (``state_rejected`` events, with the reason) per
+#: run; every reject is counted (``counters`` event, summary), the first ones also explained.
+MAX_REJECT_EVENTS = 1000
 
 TAG_STATE = wire.STATE
 TAG_LINK = wire.LINK
@@ -174,7 +178,10 @@ EVENT_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "fleet.ControllerEvent",
     "description": "A run event: agents_spawned, start, agent_lost, agent_rejoined, "
-                   "barrier_breach, barrier_cleared, angle_breach, angle_cleared, fault, stop.",
+                   "barrier_breach, barrier_cleared, angle_breach, angle_cleared, fault, stop, "
+                   "state_rejected (robot, reason), agents_exited, counters (the last record: "
+                   "commands_published, states_received, states_rejected, states_stale per robot; "
+                   "unrecorded, queue_dropped).",
     "type": "object",
     "properties": {
         "t": {"type": "number", "description": "wall clock [s]"},
@@ -659,6 +666,9 @@ class RealtimeRun:
         self._max_lateness = 0.0
         self._ticks = 0
         self._next_flush = 0.0
+        #: commands handed to each robot's publisher (compared with the log's count)
+        self.published = dict.fromkeys(self.ids, 0)
+        self.reject_events = 0
 
     # ------------------------------------------------------------------ messages
 
@@ -846,15 +856,19 @@ class RealtimeRun:
         out = core.control(now)  # the law at the tick time ...
         stamp = clock.now()  # ... the commands stamped when they are sent
         publishers = self.fs.publishers
+        published = self.published
         sent = []
-        for rid, payload in core.encode(stamp, out):  # publish every command first ...
-            sent_at = clock.now()
-            publishers[rid].put(payload)
-            sent.append((rid, payload, sent_at))
-        os.sched_yield()  # let Zenoh's I/O threads (and, on a busy host, the agents) send first
         log, f = self.log, self.config.fleet_id
-        for rid, payload, sent_at in sent:  # ... then record them
-            log.command(wire.cmd_key(f, rid), payload, sent_at, stamp)
+        try:
+            for rid, payload in core.encode(stamp, out):  # publish every command first ...
+                sent_at = clock.now()
+                publishers[rid].put(payload)
+                published[rid] += 1
+                sent.append((rid, payload, sent_at))
+            os.sched_yield()  # let Zenoh's I/O threads (and, on a busy host, the agents) send first
+        finally:  # ... then record them, also those sent before a put that failed
+            for rid, payload, sent_at in sent:
+                log.command(wire.cmd_key(f, rid), payload, sent_at, stamp)
         self._ticks += 1
         self._diagnostics(now, k, lateness, stamp - now, out)
         self._maybe_flush()
@@ -898,7 +912,8 @@ class RealtimeRun:
     def _maybe_flush(self) -> None:
         t = time.monotonic()
         if t >= self._next_flush:
-            self._next_flush = t + FLUSH_PERIOD_S
+            # due one period early: the flush then falls on the last tick within FLUSH_PERIOD_S
+            self._next_flush = t + max(FLUSH_PERIOD_S - self.period, 0.0)
             self.log.recorder.flush()
 
     def _breach_events(self, now: float, t_run: float, edge_breach: np.ndarray, angle_breach: np.ndarray,
@@ -937,8 +952,14 @@ class RealtimeRun:
         if tag == TAG_STATE:
             self.log.received(item)
             rid = _robot_of(item.key)
-            if rid is not None and self.core.on_state(item.t, rid, item.payload):
+            link = self.core.links.get(rid)
+            if link is None:
+                return
+            rejected = link.states_rejected
+            if self.core.on_state(item.t, rid, item.payload):
                 self.has_state.add(rid)
+            elif link.states_rejected > rejected:
+                self._state_rejected(item, rid)
         elif tag == TAG_TRUTH or tag == TAG_LINK:
             self.log.received(item)
         elif tag == TAG_ALIVE:
@@ -953,6 +974,31 @@ class RealtimeRun:
                 self.alive.discard(rid)
                 if self.phase == "running" and rid not in self.lost:
                     self._lose(item.t, rid)
+
+    def _state_rejected(self, item: Received, rid: int) -> None:
+        """Log why a state payload was rejected (the first :data:`MAX_REJECT_EVENTS`)."""
+        if self.reject_events >= MAX_REJECT_EVENTS:
+            return
+        self.reject_events += 1
+        try:
+            wire.decode_state(item.payload)
+            reason = "rejected"
+        except FleetError as exc:
+            reason = str(exc)[:120]
+        self.log.event(item.t, "state_rejected", robot=rid, reason=reason)
+
+    def _counters(self) -> dict[str, Any]:
+        """What the controller counted: per robot and for the session (the ``counters`` event)."""
+        links = self.core.links
+        per_robot = {str(rid): {"commands_published": self.published[rid],
+                                "states_received": links[rid].states_received,
+                                "states_rejected": links[rid].states_rejected,
+                                "states_stale": links[rid].states_stale} for rid in self.ids}
+        return {"robots": per_robot,
+                "commands_published": sum(self.published.values()),
+                "states_rejected": sum(links[rid].states_rejected for rid in self.ids),
+                "unrecorded": self.log.unrecorded if self.log is not None else 0,
+                "queue_dropped": self.queue.dropped}
 
     def _lose(self, t: float, rid: int) -> None:
         self.lost.add(rid)
@@ -998,6 +1044,7 @@ class RealtimeRun:
         for rid, payload in self.core.stop_commands(now):
             sent_at = self.clock.now()
             fs.publishers[rid].put(payload)
+            self.published[rid] += 1
             log.command(wire.cmd_key(f, rid), payload, sent_at, now)
 
     def _send_estop(self, now: float, reason: str) -> None:
@@ -1048,6 +1095,10 @@ class RealtimeRun:
                 self.log.event(self.clock.now(), "agents_exited", codes={str(k): v for k, v in codes.items()})
             except Exception:
                 pass
+        try:  # the last record: nothing is published after it
+            self.log.event(self.clock.now(), "counters", **self._counters())
+        except Exception:
+            pass
 
     def _pump_quietly(self, timeout: float) -> None:
         try:
@@ -1111,6 +1162,8 @@ def _realtime_extras(config: FleetConfig, contents: LogContents, t0: float, t_en
     events = _events(contents)
     diags = [m.decode() for m in contents.topic(DIAGNOSTICS_TOPIC)]
     stop = next((e for e in reversed(events) if e.get("event") == "stop"), {})
+    counted = next((e for e in reversed(events) if e.get("event") == "counters"), {})
+    counted_robots = counted.get("robots") or {}
     link: dict[str, dict[str, Any]] = {}
     delivered_total = dropped_total = 0
     for rid in config.robot_ids:
@@ -1141,8 +1194,12 @@ def _realtime_extras(config: FleetConfig, contents: LogContents, t0: float, t_en
         dropped_total += len(dropped_seqs)
         seen = len(delivered_seqs | dropped_seqs)
         up_seen = len(up_ok | up_lost)
+        mine = counted_robots.get(str(rid), {})
         link[str(rid)] = {
             "commands_sent": len(cmds),
+            "commands_published": mine.get("commands_published"),
+            "states_rejected": mine.get("states_rejected"),
+            "states_stale": mine.get("states_stale"),
             "states_received": len(states),
             "states_in_run": sum(1 for m in states if t0 <= m.publish_time_s <= t_end),
             "link_events": counts,
@@ -1161,6 +1218,11 @@ def _realtime_extras(config: FleetConfig, contents: LogContents, t0: float, t_en
         "cpu_s": stop.get("cpu_s"),
         "link": link,
         "delivery_ratio": delivered_total / seen_total if seen_total else None,
+        "commands_published": counted.get("commands_published"),
+        "commands_logged": sum(r["commands_sent"] for r in link.values()),
+        "states_rejected": counted.get("states_rejected"),
+        "unrecorded_samples": counted.get("unrecorded"),
+        "queue_dropped": counted.get("queue_dropped"),
         "events": {name: sum(1 for e in events if e.get("event") == name)
                    for name in ("agent_lost", "agent_rejoined", "barrier_breach", "angle_breach", "fault")},
     }
@@ -1174,7 +1236,12 @@ def summary_from_log(source: str | os.PathLike[str] | LogContents) -> dict:
     :func:`fleet.summary.truth_trajectory` and :func:`fleet.summary.summarize`. ``compute_s``
     is the loop's duration. Extra keys: ``t0``, ``t_end``, ``stopped_by``, ``ticks``,
     ``missed_ticks``, ``tick_lateness_s`` (p50/p99/max), ``cpu_s``, ``link`` (per robot),
-    ``delivery_ratio`` (downlink, from the agents' link events), ``events`` (counts).
+    ``delivery_ratio`` (downlink, from the agents' link events), ``events`` (counts),
+    ``commands_published`` (what the controller handed its publishers, from its ``counters``
+    event; equal to ``commands_logged``, the cmd messages in the log, for every finished run),
+    ``states_rejected`` (malformed state payloads), ``unrecorded_samples`` (samples on keys of
+    robots not in the configuration) and ``queue_dropped`` (samples the receive queue had to
+    drop); these four are None in a log cut short.
     A truncated log (a killed controller) gives the summary of what it holds.
 
     Raises

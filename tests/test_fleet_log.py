@@ -183,7 +183,9 @@ def test_export_csv_one_file_per_channel(real_log, tmp_path, capsys):
 
 @pytest.mark.process
 def test_truncated_real_log_is_read_as_far_as_it_goes(real_log, tmp_path, capsys):
-    cut = truncated_copy(real_log, tmp_path / "cut.mcap", 0.7)
+    # half the bytes: the tail after the last chunk holding a tick (stop rounds, summary,
+    # indexes) can exceed 30 % of a 3 s log, depending on where the periodic chunk cuts fall
+    cut = truncated_copy(real_log, tmp_path / "cut.mcap", 0.5)
     for argv in (["info", str(cut), "--json"], ["summary", str(cut)],
                  ["plot", str(cut), "--out", str(tmp_path / "p")],
                  ["export", str(cut), "--format", "json", "--out", str(tmp_path / "e.mcap")],

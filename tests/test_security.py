@@ -1,0 +1,238 @@
+"""Security over real Zenoh on loopback: TLS plus user/password authentication (issue 7).
+
+Zenoh's own settings pass through unchanged, from a ``--zenoh-config`` JSON5 file or from the
+configuration's ``zenoh`` block (fleet/transport.py). A certificate authority and a server
+certificate for ``localhost``/127.0.0.1 are made inside the test (the ``cryptography`` package,
+else the ``openssl`` command), with a user/password dictionary.
+
+- ``test_only_authenticated_sessions_reach_the_agent``: an agent listens on ``tls/`` only and
+  requires a known user (``transport.auth.usrpwd.dictionary_file``). Sessions with a wrong
+  password, with no credentials, over plain TCP, or not trusting the agent's certificate never
+  connect: their commands and e-stops never reach it (no link event at all, the robot does not
+  move) and they hear none of its reports. An authenticated session then commands the robot.
+- ``test_fleet_controller_over_tls_with_the_zenoh_block``: a whole ``fleet-controller`` run
+  with TLS and authentication configured in the YAML ``zenoh`` block, which the spawned agents
+  read too: it runs to its end and every robot executed its commands.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import json
+import shutil
+import subprocess
+import time
+from collections import Counter
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+
+from fleet import wire
+from fleet.recorder import read_messages
+from fleet.transport import SampleQueue, zenoh_config
+
+from conftest import free_port, unique_fleet_id, wait_until, write_config
+from test_controller_e2e import PERFECT, Controller, commands, link_events
+
+pytestmark = pytest.mark.process
+
+USER, PASSWORD = "fleet", "s3cret-Pa55"
+ROBOT = 2
+
+
+# --------------------------------------------------------------------------- certificates
+
+
+def _pki_cryptography(d: Path) -> None:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    now = datetime.datetime.now(datetime.timezone.utc)
+    valid = {"not_valid_before": now - datetime.timedelta(minutes=5), "not_valid_after": now + datetime.timedelta(days=1)}
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "fleet-lab test CA")])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number())
+          .not_valid_before(valid["not_valid_before"]).not_valid_after(valid["not_valid_after"])
+          .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                       content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                       key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")]))
+            .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(valid["not_valid_before"]).not_valid_after(valid["not_valid_after"])
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
+                                                        x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    pem = serialization.Encoding.PEM
+    (d / "ca.pem").write_bytes(ca.public_bytes(pem))
+    (d / "cert.pem").write_bytes(cert.public_bytes(pem))
+    (d / "key.pem").write_bytes(key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
+                                                  serialization.NoEncryption()))
+
+
+def _pki_openssl(d: Path) -> None:
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=30)
+
+    run("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-days", "1",
+        "-subj", "/CN=fleet-lab test CA", "-keyout", "ca-key.pem", "-out", "ca.pem")
+    run("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-subj", "/CN=localhost",
+        "-keyout", "key.pem", "-out", "req.pem")
+    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=critical,CA:FALSE\n"
+                               "extendedKeyUsage=serverAuth,clientAuth\n")
+    run("x509", "-req", "-in", "req.pem", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial",
+        "-days", "1", "-extfile", "ext.cnf", "-out", "cert.pem")
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory) -> Path:
+    """A folder with ca.pem, cert.pem and key.pem (localhost, 127.0.0.1) and a usrpwd dictionary."""
+    d = tmp_path_factory.mktemp("pki")
+    try:
+        _pki_cryptography(d)
+    except ImportError:
+        if shutil.which("openssl") is None:
+            pytest.skip("neither the cryptography package nor the openssl command to make a certificate")
+        _pki_openssl(d)
+    (d / "users.txt").write_text(f"{USER}:{PASSWORD}\n")
+    return d
+
+
+def tls_settings(pki: Path, *, listen: bool = False, user: str | None = USER, password: str | None = PASSWORD,
+                 trust: bool = True) -> dict:
+    """Zenoh settings (a nested mapping of Zenoh's own keys) for TLS and user/password auth."""
+    tls: dict = {}
+    if trust:
+        tls["root_ca_certificate"] = str(pki / "ca.pem")
+    if listen:
+        tls.update(listen_certificate=str(pki / "cert.pem"), listen_private_key=str(pki / "key.pem"))
+    usrpwd: dict = {}
+    if user is not None:
+        usrpwd.update(user=user, password=password)
+    if listen:
+        usrpwd["dictionary_file"] = str(pki / "users.txt")
+    settings: dict = {"transport": {"link": {"tls": tls}}}
+    if usrpwd:
+        settings["transport"]["auth"] = {"usrpwd": usrpwd}
+    return settings
+
+
+class Session:
+    """A test session connected to one endpoint, with state/link/truth inboxes for a robot."""
+
+    def __init__(self, connect: str, settings: dict, fleet: str) -> None:
+        self.session = zenoh.open(zenoh_config(connect=[connect], extra=settings))
+        base = f"fleet/{fleet}/robot/{ROBOT}"
+        self.inbox = {leaf: SampleQueue(maxsize=100_000) for leaf in ("state", "link", "truth")}
+        self.alive = SampleQueue()
+        self._entities = [self.session.declare_subscriber(f"{base}/{leaf}", q.callback(leaf))
+                          for leaf, q in self.inbox.items()]
+        self._entities.append(self.session.liveliness().declare_subscriber(f"{base}/alive", self.alive.callback("alive"),
+                                                                           history=True))
+        self.cmd = self.session.declare_publisher(wire.cmd_key(fleet, ROBOT))
+        self.estop = self.session.declare_publisher(wire.estop_key(fleet))
+        self._entities += [self.cmd, self.estop]
+
+    def decoded(self, leaf: str) -> list[dict]:
+        return [msgpack.unpackb(item.payload) for item in self.inbox[leaf].drain()]
+
+    def events(self) -> list[dict]:
+        return [ev for batch in self.decoded("link") for ev in batch["events"]]
+
+    def close(self) -> None:
+        for e in self._entities:
+            try:
+                e.undeclare()
+            except zenoh.ZError:
+                pass
+        self.session.close()
+
+
+def test_only_authenticated_sessions_reach_the_agent(tmp_path, pki, spawn_agent):
+    fleet = unique_fleet_id("tls")
+    port = free_port()
+    tls_ep, tcp_ep = f"tls/localhost:{port}", f"tcp/127.0.0.1:{port}"
+    agent_file = tmp_path / "agent.json5"
+    agent_file.write_text(json.dumps(tls_settings(pki, listen=True), indent=2))
+    config = write_config(tmp_path, network=PERFECT, fleet_id=fleet)
+    agent = spawn_agent(config, ROBOT, listen=[tls_ep], extra_args=["--zenoh-config", str(agent_file)])
+    sessions: list[Session] = []
+    try:
+        ok = Session(tls_ep, tls_settings(pki), fleet)
+        sessions.append(ok)
+        assert wait_until(lambda: len(ok.alive) > 0, 20.0), agent.stderr()
+        assert wait_until(lambda: len(ok.inbox["truth"]) >= 2, 3.0)
+        pose0 = ok.decoded("truth")[-1]
+        ok.events()
+        intruders = {
+            "wrong password": Session(tls_ep, tls_settings(pki, password="guess"), fleet),
+            "no credentials": Session(tls_ep, tls_settings(pki, user=None), fleet),
+            "plain tcp": Session(tcp_ep, {}, fleet),
+            "untrusted certificate": Session(tls_ep, tls_settings(pki, trust=False), fleet),
+        }
+        sessions += intruders.values()
+        time.sleep(1.5)  # several connection retries each
+        for k in range(20):
+            for s in intruders.values():
+                s.cmd.put(wire.encode_command(wire.Command(k, time.time(), 0.5, 0.5)))
+                s.cmd.put(b"garbage")
+            time.sleep(0.05)
+        for s in intruders.values():
+            s.estop.put(b"")
+        time.sleep(0.6)
+        for name, s in intruders.items():
+            assert not list(s.session.info.peers_zid()), f"{name}: connected"
+            assert len(s.alive) == 0 and all(len(q) == 0 for q in s.inbox.values()), f"{name}: heard the agent"
+        assert agent.alive(), agent.stderr()
+        # nothing arrived: no downlink or e-stop event at all (only the agent's own uplink
+        # reports and the watchdog holding the idle robot)
+        counts = Counter(ev["event"] for ev in ok.events())
+        assert set(counts) <= {"state_delayed", "watchdog"} and counts["state_delayed"] >= 20, counts
+        states = ok.decoded("state")
+        assert len(states) >= 20 and all(s["cmd_seq"] == -1 for s in states)
+        for m in ok.decoded("truth"):
+            assert (m["x"], m["y"], m["theta"], m["v"]) == (pose0["x"], pose0["y"], pose0["theta"], 0.0)
+
+        # the authenticated session commands the robot, and can stop it
+        for k in range(10):
+            ok.cmd.put(wire.encode_command(wire.Command(k, time.time(), 0.3, 0.0)))
+            time.sleep(0.05)
+        time.sleep(0.3)
+        ok.estop.put(b"")
+        time.sleep(0.3)
+        counts = Counter(ev["event"] for ev in ok.events())
+        assert counts["executed"] == 10 and counts["estop"] == 1, counts
+        assert ok.decoded("truth")[-1]["x"] > pose0["x"]
+        assert "Traceback" not in agent.stderr()
+    finally:
+        for s in sessions:
+            s.close()
+
+
+def test_fleet_controller_over_tls_with_the_zenoh_block(tmp_path, pki):
+    fleet = unique_fleet_id("tlsrun")
+    port = free_port()
+    config = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=2.0,
+                          zenoh=tls_settings(pki, listen=True))
+    ctl = Controller(tmp_path, config, "--listen", f"tls/localhost:{port}", "--quiet")
+    try:
+        assert ctl.wait(60) == 0, ctl.stderr()
+    finally:
+        ctl.cleanup()
+    log = read_messages(ctl.log)
+    assert ctl.summary()["stopped_by"] == "completed"
+    for rid in (1, 2, 3):
+        sent = commands(log, fleet, rid)
+        executed = {ev["seq"] for ev in link_events(log, fleet, rid) if ev["event"] == "executed"}
+        assert len(sent) >= 20 and len(executed) >= len(sent) - 2

@@ -13,6 +13,9 @@ else the ``openssl`` command), with a user/password dictionary.
 - ``test_fleet_controller_over_tls_with_the_zenoh_block``: a whole ``fleet-controller`` run
   with TLS and authentication configured in the YAML ``zenoh`` block, which the spawned agents
   read too: it runs to its end and every robot executed its commands.
+- ``test_readme_multi_host_setup``: the README's multi-host setup on loopback (a controller
+  ``--no-spawn --zenoh-config`` listening on ``tls/`` with the users file, one user and one
+  ``--zenoh-config`` file per agent): the run completes, every robot driven.
 """
 
 from __future__ import annotations
@@ -236,3 +239,41 @@ def test_fleet_controller_over_tls_with_the_zenoh_block(tmp_path, pki):
         sent = commands(log, fleet, rid)
         executed = {ev["seq"] for ev in link_events(log, fleet, rid) if ev["event"] == "executed"}
         assert len(sent) >= 20 and len(executed) >= len(sent) - 2
+
+
+def test_readme_multi_host_setup(tmp_path, pki, spawn_agent):
+    """The README's setup, on loopback: the controller (--no-spawn) listens on tls/ with a
+    --zenoh-config file holding its certificate and the users; each agent has its own user and
+    a --zenoh-config file trusting the CA. The run completes and every robot was driven."""
+    fleet = unique_fleet_id("tlsmh")
+    port = free_port()
+    users = {rid: f"robot{rid}" for rid in (1, 2, 3)}
+    (tmp_path / "users.txt").write_text("".join(f"{u}:pw-{u}\n" for u in users.values()))
+    controller_file = tmp_path / "controller.json5"
+    controller_file.write_text(json.dumps({
+        "listen": {"endpoints": [f"tls/localhost:{port}"]},
+        "transport": {
+            "link": {"tls": {"listen_certificate": str(pki / "cert.pem"), "listen_private_key": str(pki / "key.pem"),
+                             "root_ca_certificate": str(pki / "ca.pem")}},
+            "auth": {"usrpwd": {"user": "controller", "password": "pw-controller",
+                                "dictionary_file": str(tmp_path / "users.txt")}},
+        },
+    }))
+    config = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=2.0)
+    for rid, user in users.items():
+        robot_file = tmp_path / f"robot{rid}.json5"
+        robot_file.write_text(json.dumps({
+            "connect": {"endpoints": [f"tls/localhost:{port}"]},
+            "transport": {"link": {"tls": {"root_ca_certificate": str(pki / "ca.pem")}},
+                          "auth": {"usrpwd": {"user": user, "password": f"pw-{user}"}}},
+        }))
+        spawn_agent(config, rid, extra_args=["--zenoh-config", str(robot_file)])
+    ctl = Controller(tmp_path, config, "--no-spawn", "--zenoh-config", str(controller_file), "--quiet")
+    try:
+        assert ctl.wait(60) == 0, ctl.stderr()
+    finally:
+        ctl.cleanup()
+    log = read_messages(ctl.log)
+    for rid in (1, 2, 3):
+        executed = [ev for ev in link_events(log, fleet, rid) if ev["event"] == "executed"]
+        assert len(executed) >= 18, rid

@@ -72,7 +72,7 @@ from rich.text import Text
 import fleet
 from fleet import wire
 from fleet.config import FleetConfig, parse_config
-from fleet.controller import ControllerCore, ControlOutput
+from fleet.controller import START_PHASE, ControllerCore, ControlOutput
 from fleet.errors import ConfigError, FleetError, RuntimeFault
 from fleet.idlist import format_id_list
 from fleet.recorder import LogContents, McapRecorder, read_messages
@@ -816,7 +816,7 @@ class RealtimeRun:
         clock = self.clock
         self.say(f"{self.config.name}: all robots up, running {self.options.duration_s:g} s at "
                  f"{self.config.rate_hz:g} Hz ({self.law_name}); log {self.options.log_path}")
-        t0 = clock.now()
+        t0 = clock.now() + START_PHASE * self.period  # off the agents' report phase (see START_PHASE)
         self.t0 = t0
         self.cpu0 = time.process_time()
         self.core.start(t0)

@@ -238,14 +238,16 @@ class Condition:
         """Top-level configuration keys this condition replaces."""
         return {"network": self.network(), **law_variant(self.law).config_overrides(raw)}
 
-    def phases(self, config: FleetConfig) -> tuple[dict[int, float], float]:
+    def phases(self, config: FleetConfig) -> tuple[dict[int, float], float | None]:
         """Virtual-time phases: (agent start per robot id [s], controller start delay [s]).
 
         ``random``: uniform in one report period per robot (stream ``(seed, id, REPORT_PHASE)``)
         and uniform in one tick period for the controller (stream ``(seed, 0, REPORT_PHASE)``).
+        ``aligned``: every agent starts at 0 and the controller uses its own start rule
+        (``controller.START_PHASE``): the plain ``fleet-sim --mode sampled`` run.
         """
         if self.phase == "aligned":
-            return {}, 0.0
+            return {}, None
         period = config.robot_model.report_period_s
         starts = {rid: float(make_rng(self.seed, rid, REPORT_PHASE).random()) * period for rid in config.robot_ids}
         delay = float(make_rng(self.seed, 0, REPORT_PHASE).random()) / config.rate_hz

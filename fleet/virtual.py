@@ -26,7 +26,7 @@ from robot_agent.core import AgentCore, build_core
 
 from . import wire
 from .config import FleetConfig
-from .controller import ControllerCore, ControlOutput
+from .controller import START_PHASE, ControllerCore, ControlOutput
 from .errors import RuntimeFault
 from .summary import Trajectory, truth_trajectory
 
@@ -73,7 +73,7 @@ def run_virtual(
     on_tick: Callable[[float, ControlOutput], None] | None = None,
     measure_delays: bool = False,
     agent_start_s: Mapping[int, float] | None = None,
-    start_delay_s: float = 0.0,
+    start_delay_s: float | None = None,
 ) -> VirtualRunResult:
     """Run the controller against emulated agents in virtual time.
 
@@ -89,12 +89,12 @@ def run_virtual(
     agent_start_s : per robot id, the time its agent starts [s] (default 0 for every robot), i.e.
         the phase of its report cycle.
     start_delay_s : how long after holding a state from every robot the controller starts its
-        schedule [s] (default 0).
+        schedule [s] (default: ``START_PHASE`` of a period, as the real-time controller does).
 
     With the defaults every agent reports on the same cycle and every state reaches the
-    controller exactly at a tick (after the link delay): the best case of state age. A
-    real-time run has arbitrary phases (each robot's states arrive anywhere within a tick
-    period); ``fleet-stress`` draws both from the seed to model that.
+    controller half a period before a tick (after the link delay), as in a real-time run whose
+    agents start together. ``fleet-stress`` draws the phases from the seed to model arbitrary
+    start-up timing.
     """
     duration = config.duration_s if duration_s is None else duration_s
     fleet = config.fleet_id
@@ -155,6 +155,8 @@ def run_virtual(
         te, rid = heapq.heappop(heap)
         if te == agents[rid].next_event_time():
             deliver(rid, te)
+    if start_delay_s is None:
+        start_delay_s = START_PHASE / config.rate_hz
     t0 = max(te, 0.0) + float(start_delay_s)
     core.start(t0)
 

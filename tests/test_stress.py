@@ -134,7 +134,7 @@ def test_random_phases_come_from_the_seed_and_aligned_is_the_plain_sampled_run()
     assert starts == cond.phases(config)[0] and delay == cond.phases(config)[1]
     assert all(0 <= s < config.robot_model.report_period_s for s in starts.values()) and 0 <= delay < 0.1
     assert replace(cond, seed=4).phases(config) != (starts, delay)
-    assert replace(cond, phase="aligned").phases(config) == ({}, 0.0)
+    assert replace(cond, phase="aligned").phases(config) == ({}, None)
     # aligned = fleet-sim --mode sampled on the same network block
     _, summary = stress.run_condition(LAB, replace(cond, phase="aligned"), 3.0)
     plain = run_virtual(config.with_overrides(network=cond.network()), duration_s=3.0)

@@ -110,7 +110,8 @@ def build_parser() -> OneLineParser:
                    help="start every link from this built-in profile (wifi-good, wifi-typical, wifi-congested)")
     p.add_argument("--phase", choices=stress.PHASES, default="random",
                    help="virtual time: report cycles at seeded random offsets from the ticks, as in real "
-                        "time (random, default), or every report exactly on a tick (aligned, as fleet-sim)")
+                        "time (random, default), or all agents together and the controller half a period "
+                        "after their first reports (aligned: the real-time start rule, as fleet-sim)")
     p.add_argument("--duration", type=positive_float("--duration"), metavar="S",
                    help="run length [s] (default: the config's duration_s)")
     p.add_argument("--no-figures", action="store_true", help="tables and report only")

@@ -53,7 +53,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
@@ -81,6 +80,7 @@ from fleet.transport import (
     Clock,
     Received,
     SampleQueue,
+    StopFlag,
     WallClock,
     declare_command_publisher,
     declare_realtime_publisher,
@@ -92,7 +92,7 @@ __all__ = [
     "EVENT_SCHEMA", "STOP_ROUNDS", "AGENT_GRACE_S",
     "RunOptions", "RunResult", "StopRequest", "TickSchedule", "AgentProcesses",
     "RealtimeRun", "resolve_log_path", "summary_path_for", "agent_endpoint",
-    "run_window", "summary_from_log", "install_signal_handlers",
+    "run_window", "summary_from_log", "STOP_SIGNALS",
 ]
 
 MODE = "realtime"
@@ -258,31 +258,10 @@ def agent_endpoint(listen_endpoint: str) -> str:
     return f"{proto}/{host}:{port}"
 
 
-class StopRequest:
-    """Set by signal handlers or code; read by the loop. The first reason set is kept."""
-
-    def __init__(self) -> None:
-        self._event = threading.Event()
-        self.reason = ""
-
-    def set(self, reason: str) -> None:
-        if not self._event.is_set():
-            self.reason = reason
-            self._event.set()
-
-    def __bool__(self) -> bool:
-        return self._event.is_set()
-
-
-def install_signal_handlers(stop: StopRequest) -> dict[int, Any]:
-    """SIGINT, SIGTERM and SIGHUP set ``stop``; returns the previous handlers."""
-    def handler(signum: int, _frame: Any) -> None:
-        stop.set(signal.Signals(signum).name)
-
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        previous[sig] = signal.signal(sig, handler)
-    return previous
+#: The controller's stop flag (set by SIGINT, SIGTERM, SIGHUP or code).
+StopRequest = StopFlag
+#: The signals that stop a run cleanly.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class TickSchedule:

@@ -15,9 +15,11 @@ one way to build a session and one set of QoS choices:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import queue
 import re
+import signal
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -349,3 +351,38 @@ class LatestValue:
     def wait(self, timeout: float | None) -> bool:
         """Wait until something new arrived or ``timeout`` [s] passed; True if something did."""
         return self._event.wait(timeout)
+
+
+class StopFlag:
+    """Set by signal handlers or code; read by a loop. The first reason set is kept."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.reason = ""
+
+    def set(self, reason: str) -> None:
+        if not self._event.is_set():
+            self.reason = reason
+            self._event.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._event.wait(timeout)
+
+    def __bool__(self) -> bool:
+        return self._event.is_set()
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: StopFlag, signals=(signal.SIGINT, signal.SIGTERM)):
+    """Within the block, the given signals set ``stop`` (with the signal's name) instead of
+    killing the process; the previous handlers come back on exit."""
+
+    def handler(signum: int, _frame) -> None:
+        stop.set(signal.Signals(signum).name)
+
+    previous = {sig: signal.signal(sig, handler) for sig in signals}
+    try:
+        yield stop
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)

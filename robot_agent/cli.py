@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
-import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,10 +35,12 @@ from fleet.idlist import format_id_list, parse_id_list
 from fleet.transport import (
     Clock,
     SampleQueue,
+    StopFlag,
     WallClock,
     add_zenoh_args,
     declare_realtime_publisher,
     has_endpoints,
+    stop_on_signals,
     zenoh_config_from_args,
     zenoh_error_text,
 )
@@ -83,31 +83,6 @@ def _id_list(text: str) -> tuple[int, ...]:
 
 
 # --------------------------------------------------------------------------- stop conditions
-
-
-class StopFlag:
-    """Set by signal handlers, by the parent watch, or by code; read by the loop."""
-
-    def __init__(self) -> None:
-        self._event = threading.Event()
-        self.reason = ""
-
-    def set(self, reason: str) -> None:
-        if not self._event.is_set():
-            self.reason = reason
-            self._event.set()
-
-    def __bool__(self) -> bool:
-        return self._event.is_set()
-
-
-def install_signal_handlers(stop: StopFlag) -> None:
-    """SIGINT and SIGTERM set ``stop`` (the loop then stops the robot and exits 0)."""
-    def handler(signum: int, _frame: Any) -> None:
-        stop.set(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 def parent_watch(parent_pid: int | None) -> Callable[[], bool]:
@@ -272,8 +247,12 @@ def _fail(code: int, message: str) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    stop = StopFlag()
-    install_signal_handlers(stop)
+    # SIGINT and SIGTERM set the flag: the loop then stops the robot, and the agent exits 0.
+    with stop_on_signals(StopFlag()) as stop:
+        return _serve(args, stop)
+
+
+def _serve(args: argparse.Namespace, stop: StopFlag) -> int:
     parent_gone = parent_watch(args.parent_pid)
     clock = WallClock()
     ids = (args.id,) if args.id is not None else args.ids

@@ -29,44 +29,25 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import socket
 import sys
 from collections.abc import Sequence
-from typing import NoReturn
 
-from fleet.config import LAWS, MAX_DURATION_S, load_config
+from fleet.config import LAWS, load_config
 from fleet.errors import ConfigError
 from fleet.realtime import (
     RealtimeRun,
     RunOptions,
     StopRequest,
     agent_endpoint,
-    install_signal_handlers,
+    STOP_SIGNALS,
     resolve_log_path,
 )
-from fleet.transport import add_zenoh_args, apply_mode, zenoh_config
+from fleet.transport import add_zenoh_args, apply_mode, stop_on_signals, zenoh_config
+
+from .common import OneLineParser, positive_float
 
 PROG = "fleet-controller"
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error (``fleet-controller: error: ...``) and exit 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not (value > 0.0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
-    if value > MAX_DURATION_S:
-        raise argparse.ArgumentTypeError(f"expected at most {MAX_DURATION_S:g} s, got {text!r}")
-    return value
 
 
 def _count(text: str) -> int:
@@ -80,14 +61,14 @@ def _count(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineParser(
         prog=PROG,
         description="Drive the fleet in real time over Zenoh: spawn one robot-agent per robot, "
                     "wait for all of them, run the formation law at rate_hz for the duration, "
                     "stop every robot, write one MCAP log and print the summary (JSON) on stdout.",
     )
     parser.add_argument("--config", required=True, metavar="FILE", help="fleet configuration (YAML)")
-    parser.add_argument("--duration", type=_positive, default=None, metavar="S",
+    parser.add_argument("--duration", type=positive_float("--duration"), default=None, metavar="S",
                         help="run length [s] (default: duration_s of the configuration)")
     parser.add_argument("--log", default=None, metavar="PATH",
                         help="MCAP log file, or an existing directory for the configured file name "
@@ -158,13 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2
-    stop = StopRequest()
-    previous = install_signal_handlers(stop)
-    try:
+    with stop_on_signals(StopRequest(), STOP_SIGNALS) as stop:
         result = RealtimeRun(config, options, stop).run()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     if result.summary is not None:
         print(json.dumps(result.summary, indent=2), flush=True)
     if result.exit_code != 0:

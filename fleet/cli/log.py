@@ -36,6 +36,7 @@ from rich.table import Table
 
 from fleet import figures  # selects matplotlib's Agg backend before pyplot is used
 from fleet.errors import ConfigError, FleetError
+from fleet.cli.common import OneLineParser
 from fleet.logread import (
     FleetLog,
     LogFileError,
@@ -55,15 +56,8 @@ PROGRESS_MIN_BYTES = 4 * 1024 * 1024
 PROGRESS_MIN_MESSAGES = 20_000
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    """argparse whose usage errors are one line on stderr and exit 2 (subparsers inherit it)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    parser = _OneLineParser(prog=PROG, description="Read a recorded fleet run (MCAP log).")
+    parser = OneLineParser(prog=PROG, description="Read a recorded fleet run (MCAP log).")
     parser.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
     sub = parser.add_subparsers(dest="command", required=True, metavar="{info,summary,plot,export}")
 

@@ -20,16 +20,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
-import threading
 from collections.abc import Sequence
-from typing import Any
 
 import zenoh
 
 from fleet.errors import ConfigError
-from fleet.transport import add_zenoh_args, zenoh_config, zenoh_error_text
+from fleet.transport import StopFlag, add_zenoh_args, stop_on_signals, zenoh_config, zenoh_error_text
 
 from .common import EXIT_FAULT, EXIT_OK, EXIT_USAGE, OneLineParser
 
@@ -68,31 +65,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    stopped = threading.Event()
-    reason: list[str] = []
-
-    def handler(signum: int, _frame: Any) -> None:
-        reason.append(signal.Signals(signum).name)
-        stopped.set()
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with zenoh.open(conf) as session:
+        with stop_on_signals(StopFlag()) as stop, zenoh.open(conf) as session:
             if not args.quiet:
                 where = ", ".join(args.listen) or (DEFAULT_LISTEN if args.zenoh_config is None
                                                    else "the configured endpoints")
                 print(f"{PROG}: routing on {where} (zid {session.zid()}, pid {os.getpid()})",
                       file=sys.stderr, flush=True)
-            while not stopped.wait(0.5):
+            while not stop.wait(0.5):
                 pass
     except zenoh.ZError as exc:
         print(f"{PROG}: Zenoh failed: {zenoh_error_text(exc)}", file=sys.stderr)
         return EXIT_FAULT
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
     if not args.quiet:
-        print(f"{PROG}: stopped ({reason[0] if reason else 'signal'})", file=sys.stderr, flush=True)
+        print(f"{PROG}: stopped ({stop.reason or 'signal'})", file=sys.stderr, flush=True)
     return EXIT_OK
 
 

@@ -71,5 +71,19 @@ def positive_float(flag: str, maximum: float = MAX_DURATION_S) -> Callable[[str]
     return convert
 
 
+def positive_int(flag: str) -> Callable[[str], int]:
+    """An argparse type: a whole number of at least 1."""
+    def convert(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} expects a whole number, got {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{flag} expects a positive whole number, got {text!r}")
+        return value
+
+    return convert
+
+
 def argv_list(argv: Sequence[str] | None) -> list[str] | None:
     return None if argv is None else list(argv)

@@ -45,19 +45,9 @@ from fleet.realtime import (
 )
 from fleet.transport import add_zenoh_args, apply_mode, stop_on_signals, zenoh_config
 
-from .common import OneLineParser, positive_float
+from .common import OneLineParser, positive_float, positive_int
 
 PROG = "fleet-controller"
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"control law, one of {', '.join(LAWS)} (default: controller.law)")
     parser.add_argument("--no-spawn", action="store_true",
                         help="do not start agents; wait for agents started elsewhere to connect")
-    parser.add_argument("--robots-per-agent", type=_count, default=1, metavar="K",
+    parser.add_argument("--robots-per-agent", type=positive_int("--robots-per-agent"), default=1, metavar="K",
                         help="spawn one robot-agent process per K robots (one Zenoh session each; "
                              "default 1: one process per robot)")
     parser.add_argument("--quiet", "-q", action="store_true",

@@ -43,7 +43,7 @@ from rich.progress import (
 from .. import stress
 from ..config import load_config
 from ..errors import ConfigError
-from .common import OneLineParser, parse_list, positive_float, run
+from .common import OneLineParser, parse_list, positive_float, positive_int, run
 
 PROG = "fleet-stress"
 
@@ -53,19 +53,6 @@ def _default_jobs() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not Linux
         return max(1, os.cpu_count() or 1)
-
-
-def _count(flag: str):
-    def convert(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{flag} expects a whole number, got {text!r}") from None
-        if value < 1:
-            raise argparse.ArgumentTypeError(f"{flag} expects a positive whole number, got {text!r}")
-        return value
-
-    return convert
 
 
 def _number(flag: str):
@@ -90,9 +77,9 @@ def build_parser() -> OneLineParser:
                    help="comma-separated mean one-way delays [ms], applied to downlink and uplink")
     p.add_argument("--loss", required=True, metavar="LIST",
                    help="comma-separated loss probabilities in [0, 1], applied to downlink and uplink")
-    p.add_argument("--seeds", type=_count("--seeds"), default=3, metavar="N",
+    p.add_argument("--seeds", type=positive_int("--seeds"), default=3, metavar="N",
                    help="runs per condition, with network.seed = 0 .. N-1 (default 3)")
-    p.add_argument("--jobs", type=_count("--jobs"), default=_default_jobs(), metavar="N",
+    p.add_argument("--jobs", type=positive_int("--jobs"), default=_default_jobs(), metavar="N",
                    help="worker processes for virtual-time runs (default: the CPUs available; "
                         "ignored with --realtime)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/stress-{name}[-realtime])")

@@ -38,7 +38,6 @@ a few microseconds.
 
 from __future__ import annotations
 
-import difflib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -46,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from ._checks import is_number, suggest
 from fleet.errors import ConfigError
 
 __all__ = [
@@ -74,18 +74,6 @@ PANEL_DTHETA = 0.75
 _GL = tuple(
     (0.5 * (1.0 + float(x)), 0.5 * float(wt)) for x, wt in zip(*np.polynomial.legendre.leggauss(6))
 )
-
-
-def _suggest(key: str, valid: list[str]) -> str:
-    close = difflib.get_close_matches(str(key), valid, n=1)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
-    return f"unknown key {key!r}{hint} (valid: {', '.join(valid)})"
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-        value, (bool, np.bool_)
-    )
 
 
 @dataclass(frozen=True)
@@ -149,7 +137,7 @@ class FirmwareParams:
         for name, (inf_ok, zero_ok) in self._RULES.items():
             raw = getattr(self, name)
             where = f"{self.path}.{name}"
-            if not _is_number(raw):
+            if not is_number(raw):
                 raise ConfigError(where, "must be a number", raw)
             value = float(raw)
             if math.isnan(value):
@@ -219,7 +207,7 @@ class FirmwareParams:
         bases = {"amigobot": cls.amigobot, "ideal": cls.ideal}
         if isinstance(value, str):
             if value not in bases:
-                raise ConfigError(path, _suggest(value, list(bases)).replace("key", "model", 1))
+                raise ConfigError(path, suggest(value, list(bases)).replace("key", "model", 1))
             return bases[value](path)
         if not isinstance(value, Mapping):
             raise ConfigError(path, "must be 'amigobot', 'ideal' or a mapping of limits", value)
@@ -234,7 +222,7 @@ class FirmwareParams:
             elif key in valid:
                 overrides[key] = item
             else:
-                raise ConfigError(f"{path}.{key}", _suggest(key, valid + ["base"]))
+                raise ConfigError(f"{path}.{key}", suggest(key, valid + ["base"]))
         return replace(bases[base](path), **overrides)
 
 

@@ -68,6 +68,7 @@ from typing import Any
 import numpy as np
 
 from emulator.seeding import DOWNLINK, UPLINK, make_rng
+from ._checks import is_int, is_number, suggest
 from fleet.errors import ConfigError
 
 __all__ = [
@@ -114,22 +115,6 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 _PROFILE_ALIASES = {"good": "wifi-good", "typical": "wifi-typical", "congested": "wifi-congested"}
-
-
-def _suggest(key: Any, valid: list[str]) -> str:
-    close = difflib.get_close_matches(str(key), valid, n=1)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
-    return f"unknown key {key!r}{hint} (valid: {', '.join(valid)})"
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-        value, (bool, np.bool_)
-    )
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
 def _phi(a: float) -> float:
@@ -187,7 +172,7 @@ class LinkParams:
             where = f"{self.path}.{name}"
             if raw is None and optional:
                 return
-            if not _is_number(raw):
+            if not is_number(raw):
                 raise ConfigError(where, "must be a number", raw)
             value = float(raw)
             if not math.isfinite(value):
@@ -302,13 +287,13 @@ class LinkParams:
                 target = "loss_bad" if key == "h" else "loss_good"
                 if target in mapping:
                     raise ConfigError(f"{path}.{key}", f"give {key} or {target}, not both")
-                if not _is_number(value) or not 0 <= float(value) <= 1:
+                if not is_number(value) or not 0 <= float(value) <= 1:
                     raise ConfigError(f"{path}.{key}", "must be a number in [0, 1]", value)
                 kwargs[target] = 1.0 - float(value)
             elif key in valid:
                 kwargs[key] = value
             else:
-                raise ConfigError(f"{path}.{key}", _suggest(key, valid + ["h", "k"]))
+                raise ConfigError(f"{path}.{key}", suggest(key, valid + ["h", "k"]))
         return cls(path=path, **kwargs)
 
 
@@ -449,11 +434,11 @@ class NetworkParams:
     profile: str | None = None
 
     def __post_init__(self) -> None:
-        if not _is_int(self.seed) or self.seed < 0:
+        if not is_int(self.seed) or self.seed < 0:
             raise ConfigError("network.seed", "must be a non-negative integer", self.seed)
         seen = set()
         for rid, _, _ in self.robots:
-            if not _is_int(rid) or rid <= 0 or rid in seen:
+            if not is_int(rid) or rid <= 0 or rid in seen:
                 raise ConfigError("network.robots", "robot ids must be unique positive integers", rid)
             seen.add(rid)
 
@@ -503,7 +488,7 @@ class NetworkParams:
         valid = ["profile", "downlink", "uplink", "seed", "robots"]
         for key in value:
             if key not in valid:
-                raise ConfigError(f"{path}.{key}", _suggest(key, valid))
+                raise ConfigError(f"{path}.{key}", suggest(key, valid))
         profile = value.get("profile")
         base: dict[str, dict[str, Any]] = {"downlink": {}, "uplink": {}}
         if profile is not None:
@@ -526,7 +511,7 @@ class NetworkParams:
             merged[d] = _merge(base[d], block)
         links = {d: LinkParams.from_mapping(merged[d], f"{path}.{d}") for d in merged}
         seed = value.get("seed", 1)
-        if not _is_int(seed) or seed < 0:
+        if not is_int(seed) or seed < 0:
             raise ConfigError(f"{path}.seed", "must be a non-negative integer", seed)
         robots = value.get("robots") or {}
         if not isinstance(robots, Mapping):
@@ -535,7 +520,7 @@ class NetworkParams:
         overrides = []
         for rid, block in robots.items():
             where = f"{path}.robots.{rid}"
-            if not _is_int(rid) or rid <= 0:
+            if not is_int(rid) or rid <= 0:
                 raise ConfigError(where, "robot id must be a positive integer", rid)
             if block is None:
                 block = {}
@@ -543,7 +528,7 @@ class NetworkParams:
                 raise ConfigError(where, "must be a mapping with downlink and/or uplink", block)
             for key in block:
                 if key not in ("downlink", "uplink"):
-                    raise ConfigError(f"{where}.{key}", _suggest(key, ["downlink", "uplink"]))
+                    raise ConfigError(f"{where}.{key}", suggest(key, ["downlink", "uplink"]))
             pair = []
             for d in ("downlink", "uplink"):
                 sub = block.get(d) or {}

@@ -61,9 +61,13 @@ ON = {"latency_compensation": {"enabled": True}}
 
 
 def test_compensation_is_the_identity_on_a_perfect_link(lab):
+    """No latency at all: a perfect link and states fresh at every tick (the controller's ticks on
+    the agents' report cycle, start_delay_s=0). With the default start rule the states are half a
+    period old even on a perfect link, and predicting across that age is compensation's job."""
     ticks = []
-    off = run_virtual(_with(lab), duration_s=20.0)
-    on = run_virtual(_with(lab, controller=ON), duration_s=20.0, on_tick=lambda t, out: ticks.append(out))
+    off = run_virtual(_with(lab), duration_s=20.0, start_delay_s=0.0)
+    on = run_virtual(_with(lab, controller=ON), duration_s=20.0, start_delay_s=0.0,
+                     on_tick=lambda t, out: ticks.append(out))
     assert_allclose(on.trajectory.poses, off.trajectory.poses, rtol=0, atol=1e-9)
     assert all(out.compensation is not None for out in ticks)
     assert max(float(np.max(np.abs(out.compensation.horizon_s))) for out in ticks) == 0.0
@@ -77,10 +81,13 @@ def test_off_by_default_and_no_compensation_info(lab):
 
 
 def test_prediction_equals_the_true_pose_when_the_command_lands(lab):
-    """300 ms each way, constant: the pose predicted for t + delta is the robot's true pose then."""
+    """300 ms each way, constant: the pose predicted for t + delta is the robot's true pose then.
+
+    Ticks on the report cycle (start_delay_s=0) put each landing time on a ground-truth sample,
+    so the truth is read exactly instead of interpolated linearly across a 100 ms arc."""
     config = _with(lab, network=_link(300.0), controller=ON)
     outs = []
-    result = run_virtual(config, duration_s=12.0, on_tick=lambda t, out: outs.append((t, out)))
+    result = run_virtual(config, duration_s=12.0, start_delay_s=0.0, on_tick=lambda t, out: outs.append((t, out)))
     tr = result.trajectory
     errors = []
     for t, out in outs:

@@ -23,7 +23,7 @@ from fleet.transport import (
     zenoh_config_from_args,
 )
 
-from conftest import endpoint, free_port, loopback_zenoh_config
+from conftest import free_port, loopback_zenoh_config
 
 
 def _get(conf: zenoh.Config, key: str):

@@ -290,17 +290,7 @@ class FleetLog:
 
     def truth_samples(self) -> dict[int, list[tuple[float, float, float, float]]]:
         """Per robot (t, x, y, theta): the ground truth at each report, t = the report stamp [s]."""
-        out: dict[int, list[tuple[float, float, float, float]]] = {}
-        for rid, streams in self.robots.items():
-            rows = []
-            for msg in streams.truth:
-                try:
-                    tr = wire.decode_truth(msg.data)
-                except WireError:
-                    continue
-                rows.append((tr.stamp, tr.x, tr.y, tr.theta))
-            out[rid] = rows
-        return out
+        return {rid: wire.truth_rows(msg.data for msg in streams.truth) for rid, streams in self.robots.items()}
 
     def trajectory(self, window: RunWindow | None = None) -> Trajectory:
         """The ground-truth trajectory over the run, t = 0 at the run's t0."""
@@ -340,13 +330,7 @@ class FleetLog:
 
     def link_events(self, robot_id: int) -> list[dict[str, Any]]:
         """Every link event of robot_id's batches, in batch order."""
-        events: list[dict[str, Any]] = []
-        for msg in self.robots[robot_id].link:
-            try:
-                events.extend(wire.decode_link_batch(msg.data)["events"])
-            except WireError:
-                continue
-        return events
+        return wire.link_events(msg.data for msg in self.robots[robot_id].link)
 
 
 def _finite(x: Any) -> bool:

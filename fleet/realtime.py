@@ -1153,22 +1153,17 @@ def _realtime_extras(config: FleetConfig, contents: LogContents, t0: float, t_en
         dropped_seqs: set[int] = set()
         up_ok: set[int] = set()
         up_lost: set[int] = set()
-        for m in contents.topic(wire.link_key(config.fleet_id, rid)):
-            try:
-                batch = wire.decode_link_batch(m.data)
-            except FleetError:
-                continue
-            for ev in batch["events"]:
-                name = ev["event"]
-                counts[name] = counts.get(name, 0) + 1
-                if name == "delayed":
-                    delivered_seqs.add(ev["seq"])
-                elif name == "dropped":
-                    dropped_seqs.add(ev["seq"])
-                elif name == "state_delayed":
-                    up_ok.add(ev["seq"])
-                elif name == "state_dropped":
-                    up_lost.add(ev["seq"])
+        for ev in wire.link_events(m.data for m in contents.topic(wire.link_key(config.fleet_id, rid))):
+            name = ev["event"]
+            counts[name] = counts.get(name, 0) + 1
+            if name == "delayed":
+                delivered_seqs.add(ev["seq"])
+            elif name == "dropped":
+                dropped_seqs.add(ev["seq"])
+            elif name == "state_delayed":
+                up_ok.add(ev["seq"])
+            elif name == "state_dropped":
+                up_lost.add(ev["seq"])
         delivered_total += len(delivered_seqs)
         dropped_total += len(dropped_seqs)
         seen = len(delivered_seqs | dropped_seqs)
@@ -1235,16 +1230,8 @@ def summary_from_log(source: str | os.PathLike[str] | LogContents) -> dict:
     config = parse_config(yaml.safe_load(text), text, "")
     law = contents.metadata.get("fleet", {}).get("law") or config.controller.law
     t0, t_end = run_window(contents)
-    samples: dict[int, list[tuple[float, float, float, float]]] = {}
-    for rid in config.robot_ids:
-        rows = []
-        for m in contents.topic(wire.truth_key(config.fleet_id, rid)):
-            try:
-                tr = wire.decode_truth(m.data)
-            except FleetError:
-                continue
-            rows.append((tr.stamp, tr.x, tr.y, tr.theta))
-        samples[rid] = rows
+    samples = {rid: wire.truth_rows(m.data for m in contents.topic(wire.truth_key(config.fleet_id, rid)))
+               for rid in config.robot_ids}
     trajectory = truth_trajectory(config, samples, t0, t_end)
     stop = next((e for e in reversed(_events(contents)) if e.get("event") == "stop"), {})
     compute_s = float(stop.get("loop_s") or (t_end - t0))

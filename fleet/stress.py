@@ -453,14 +453,9 @@ def _log_link_stats(log_path: Path, config: FleetConfig) -> tuple[np.ndarray, fl
             except FleetError:
                 continue
             stamps[cmd.seq] = cmd.stamp
-        for m in contents.topic(wire.link_key(config.fleet_id, rid)):
-            try:
-                batch = wire.decode_link_batch(m.data)
-            except FleetError:
-                continue
-            for ev in batch["events"]:
-                if ev.get("event") == "delayed" and ev.get("seq") in stamps:
-                    delays.append(1e3 * (ev["t"] + ev["delay"] - stamps[ev["seq"]]))
+        for ev in wire.link_events(m.data for m in contents.topic(wire.link_key(config.fleet_id, rid))):
+            if ev.get("event") == "delayed" and ev.get("seq") in stamps:
+                delays.append(1e3 * (ev["t"] + ev["delay"] - stamps[ev["seq"]]))
     saturated = [s for m in contents.topic(DIAGNOSTICS_TOPIC) for s in (m.decode().get("saturated") or [])]
     return np.asarray(delays, float), (sum(saturated) / len(saturated) if saturated else None)
 

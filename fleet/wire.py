@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from collections.abc import Iterable
 from typing import Any
 
 import msgpack
@@ -433,3 +434,26 @@ LINK_BATCH_SCHEMA: dict[str, Any] = {
 SCHEMAS: dict[str, dict[str, Any]] = {
     CMD: CMD_SCHEMA, STATE: STATE_SCHEMA, TRUTH: TRUTH_SCHEMA, LINK: LINK_BATCH_SCHEMA,
 }
+
+
+def truth_rows(payloads: Iterable[bytes]) -> list[tuple[float, float, float, float]]:
+    """(stamp, x, y, theta) of every valid truth payload, in order; invalid ones are skipped."""
+    rows = []
+    for payload in payloads:
+        try:
+            tr = decode_truth(payload)
+        except WireError:
+            continue
+        rows.append((tr.stamp, tr.x, tr.y, tr.theta))
+    return rows
+
+
+def link_events(payloads: Iterable[bytes]) -> list[dict[str, Any]]:
+    """Every event of the valid link-batch payloads, in order; invalid batches are skipped."""
+    events: list[dict[str, Any]] = []
+    for payload in payloads:
+        try:
+            events.extend(decode_link_batch(payload)["events"])
+        except WireError:
+            continue
+    return events

@@ -39,6 +39,7 @@ __all__ = [
     "ControlOutput",
     "ControllerCore",
     "RobotLink",
+    "margins",
 ]
 
 
@@ -140,19 +141,26 @@ class FormationController:
         return ControlOutput(t, v, w, saturated, out)
 
     def margins(self, t: float, law_out: LawOutput) -> tuple[np.ndarray, np.ndarray]:
-        """Normalised distances to the prescribed bounds: per edge and per robot.
+        """Normalised distances to the prescribed bounds at controller time t (see :func:`margins`)."""
+        return margins(self.config, self.bounds, t, law_out.distance_errors, law_out.theta_error)
 
-        Edge margin: min(1 - z/z_upper, 1 + z/z_lower) with z = eta/beta (1 at
-        the desired distance, 0 on a bound, negative beyond). Robot margin:
-        1 - |theta~| / (theta_max beta_theta(t)).
-        """
-        ppc = self.config.controller.fixed_time_ppc
-        g = self.graph
-        d = law_out.distance_errors + g.d_des
-        z = (d**2 - g.d_des**2) / ppc.beta(t)
-        edge = np.minimum(1.0 - z / self.bounds.z_upper, 1.0 + z / self.bounds.z_lower)
-        angle = 1.0 - np.abs(law_out.theta_error) / (ppc.theta_max * ppc.beta_theta(t))
-        return edge, angle
+
+def margins(config: FleetConfig, bounds: EdgeBounds, t, distance_errors, theta_errors):
+    """Normalised distances to the prescribed bounds: per edge and per robot.
+
+    Edge margin: min(1 - z/z_upper, 1 + z/z_lower) with z = eta/beta(t) (1 at the desired
+    distance, 0 on a bound, negative beyond): the prescribed bounds of eq. (22) are constant in z.
+    Robot margin: 1 - |theta~| / (theta_max beta_theta(t)). ``t`` is a scalar or an (m,) array;
+    errors are (l,) and (n,), or (m, l) and (m, n) for m samples.
+    """
+    ppc = config.controller.fixed_time_ppc
+    t = np.asarray(t, float)
+    col = (slice(None), None) if t.ndim else ()
+    d_des = config.formation.distances
+    z = ((distance_errors + d_des) ** 2 - d_des**2) / ppc.beta(t)[col]
+    edge = np.minimum(1.0 - z / bounds.z_upper, 1.0 + z / bounds.z_lower)
+    angle = 1.0 - np.abs(theta_errors) / (ppc.theta_max * ppc.beta_theta(t)[col])
+    return edge, angle
 
 
 @dataclass

@@ -14,7 +14,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .config import FleetConfig
-from .controller import bounds_for, build_law
+from .controller import bounds_for, build_law, margins
 from .laws import wrap_angle
 
 __all__ = ["summarize", "truth_trajectory", "json_ready", "SETTLE_TOL_M", "Trajectory"]
@@ -49,24 +49,6 @@ def angle_errors(config: FleetConfig, law_name: str, t: np.ndarray, poses: np.nd
     return out
 
 
-def margins(config: FleetConfig, t: np.ndarray, poses: np.ndarray, theta_err: np.ndarray):
-    """Normalised distances to the prescribed bounds over time.
-
-    Returns (edge (m, l), angle (m, n)): 1 at zero error, 0 on the bound,
-    negative beyond it. The edge margin is measured in z = eta/beta, where
-    the prescribed bounds of eq. (22) are constant.
-    """
-    ppc = config.controller.fixed_time_ppc
-    bounds = bounds_for(config, poses[0])
-    d = edge_errors(config, poses) + config.formation.distances
-    beta = np.array([ppc.beta(s) for s in t])[:, None]
-    z = (d**2 - config.formation.distances**2) / beta
-    edge = np.minimum(1.0 - z / bounds.z_upper, 1.0 + z / bounds.z_lower)
-    beta_th = np.array([ppc.beta_theta(s) for s in t])[:, None]
-    angle = 1.0 - np.abs(theta_err) / (ppc.theta_max * beta_th)
-    return edge, angle
-
-
 def settling_time(t: np.ndarray, errors: np.ndarray, tol: float = SETTLE_TOL_M) -> float | None:
     """First time after which every |e_ij| stays below tol, or None."""
     outside = np.any(np.abs(errors) >= tol, axis=1)
@@ -91,11 +73,9 @@ def summarize(
     errors = edge_errors(config, poses)
     bounds = bounds_for(config, poses[0])
     theta_err = angle_errors(config, law_name, t, poses)
-    edge_margin, angle_margin = margins(config, t, poses, theta_err)
+    edge_margin, angle_margin = margins(config, bounds, t, errors, theta_err)
     ppc = config.controller.fixed_time_ppc
     d = errors + config.formation.distances
-    law0 = build_law(config, law_name, poses[0])
-    out0 = law0(0.0, poses[0], config.v0(0.0), config.v0_dot(0.0))
     summary = {
         "name": config.name,
         "law": law_name,
@@ -103,7 +83,7 @@ def summarize(
         "duration_s": float(t[-1] - t[0]),
         "robots": list(config.robot_ids),
         "edges": [list(e) for e in config.formation.edges_ids],
-        "initial_angle_errors": [float(x) for x in out0.theta_error],
+        "initial_angle_errors": [float(x) for x in theta_err[0]],  # theta_i(0) - theta_id(0)
         "max_error": errors.max(axis=0).tolist(),
         "min_error": errors.min(axis=0).tolist(),
         "final_error": errors[-1].tolist(),

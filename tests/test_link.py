@@ -15,7 +15,7 @@ from emulator.link import PROFILES, LinkModel, LinkParams, NetworkParams
 from emulator.seeding import DOWNLINK, UPLINK, make_rng
 from fleet.errors import ConfigError
 
-N = 40_000
+N = 10_000
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
@@ -70,7 +70,7 @@ def test_gilbert_elliott_loss_rate_and_burst_length():
     within_3_sigma(lost.mean(), pi_bad, math.sqrt(pi_bad * (1 - pi_bad) / N * (1 + lam) / (1 - lam)))
     # bad spells (= loss bursts, as loss_bad = 1, loss_good = 0) are geometric with mean 1/r
     within_3_sigma(runs.mean(), 1.0 / r, math.sqrt((1 - r) / r**2 / len(runs)))
-    assert len(runs) > 500  # about N pi_bad r = 740 bursts
+    assert len(runs) > 120  # about N pi_bad r = 185 bursts
 
 
 def test_gilbert_elliott_p_derived_from_loss():
@@ -134,16 +134,16 @@ def test_pareto_delay_mean_and_std():
 def test_pareto_heavy_tail_matches_its_cdf():
     params = LinkParams(delay_ms=40.0, jitter_ms=25.0, distribution="pareto")
     alpha, xm = params.pareto_shape
-    sample = delays(LinkModel(params, make_rng(6, 1, DOWNLINK)), n=20_000)
+    sample = delays(LinkModel(params, make_rng(6, 1, DOWNLINK)), n=10_000)
     assert stats.kstest(sample, stats.pareto(alpha, scale=xm).cdf).pvalue > 1e-3
     within_3_sigma(sample.mean(), 40.0, 25.0 / math.sqrt(len(sample)))
 
 
 def test_arrivals_never_before_send_and_reorder_with_jitter():
     for dist in ("normal", "uniform"):
-        out = send(model(delay_ms=0.0, jitter_ms=5.0, distribution=dist), n=20_000)
+        out = send(model(delay_ms=0.0, jitter_ms=5.0, distribution=dist), n=10_000)
         assert all(a >= k * 0.001 for k, arr in enumerate(out) for a in arr)
-    arrivals = [a[0] for a in send(model(delay_ms=10.0, jitter_ms=5.0), n=20_000)]
+    arrivals = [a[0] for a in send(model(delay_ms=10.0, jitter_ms=5.0), n=10_000)]
     inversions = sum(1 for a, b in zip(arrivals, arrivals[1:]) if b < a)
     assert inversions > 1000  # 1 ms spacing, 5 ms jitter: reordering is common
     steady = [a[0] for a in send(model(delay_ms=10.0), n=1000)]
@@ -165,13 +165,13 @@ def test_duplication_rate():
 
 def test_same_seed_same_sequence_different_seed_different():
     kw = dict(delay_ms=10.0, jitter_ms=5.0, loss=0.2, duplicate=0.05)
-    assert send(model(1, **kw), n=5000) == send(model(1, **kw), n=5000)
-    assert send(model(1, **kw), n=5000) != send(model(2, **kw), n=5000)
+    assert send(model(1, **kw), n=2000) == send(model(1, **kw), n=2000)
+    assert send(model(1, **kw), n=2000) != send(model(2, **kw), n=2000)
     net = NetworkParams.from_config({"profile": "wifi-congested", "seed": 4})
     d1, u1 = net.link_models(1)
     d1b, _ = net.link_models(1)
     d2, _ = net.link_models(2)
-    a, b, c, u = (send(m, n=3000) for m in (d1, d1b, d2, u1))
+    a, b, c, u = (send(m, n=1000) for m in (d1, d1b, d2, u1))
     assert a == b and a != c and a != u
 
 

@@ -22,11 +22,9 @@ from pathlib import Path
 from fleet.cli.common import OneLineParser, parse_list, positive_float, run_command
 from fleet.config import BREACH_POLICIES, LAWS, FleetConfig, load_config
 from fleet.errors import ConfigError, RuntimeFault
-from fleet.log import figures
 from fleet.log.foxglove import FleetView
 from fleet.log.summary import Trajectory, json_ready, summarize
 from fleet.log.viewfile import ViewFile, ViewFileSink
-from fleet.run.continuous import run_continuous
 from fleet.run.virtual import run_virtual
 
 PROG = "fleet-sim"
@@ -59,6 +57,8 @@ def simulate(config: FleetConfig, law: str, mode: str, duration: float | None,
     """One run: its summary and trajectory; a sampled run writes its Foxglove view to
     ``view_path`` (:mod:`fleet.log.viewfile`) when given."""
     if mode == "continuous":
+        from fleet.run.continuous import run_continuous  # scipy: only for this mode
+
         result = run_continuous(config.control, config.duration_s if duration is None else duration, law)
         if result.status != 0:
             raise RuntimeFault(f"integration failed: {result.message}")
@@ -102,6 +102,8 @@ def _run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError("--out", f"cannot create the folder: {exc.strerror}", str(out)) from None
+    if not args.no_figures:
+        from fleet.log import figures  # matplotlib: 0.8 s of start-up, only when drawing
     runs: dict[str, Trajectory] = {}
     summaries = []
     for law in laws:

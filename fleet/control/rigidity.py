@@ -12,9 +12,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sparse
-import scipy.sparse.linalg as sparse_linalg
-from scipy.optimize import least_squares
 
 from fleet.errors import ConfigError, check_keys
 
@@ -146,6 +143,8 @@ def realise_distances(
     def residual(flat: np.ndarray) -> np.ndarray:
         return (edge_function(flat.reshape(n, 2), edges) - target) / scale**2
 
+    from scipy.optimize import least_squares  # here: scipy costs a process 0.6 s of start-up
+
     starts = [guess.reshape(-1)] + [rng.normal(scale=scale, size=2 * n) for _ in range(attempts)]
     for start in starts:
         sol = least_squares(residual, start, xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=2000)
@@ -262,14 +261,20 @@ class RigidityGram:
         self.edges = np.asarray(edges, int)
         n_edges = self.edges.shape[0]
         self.n_edges = n_edges
-        rows = np.repeat(np.arange(n_edges), 2)
-        incidence = sparse.csr_matrix((np.tile([1.0, -1.0], n_edges), (rows, self.edges.reshape(-1))),
-                                      shape=(n_edges, self.n))
-        signs = (incidence @ incidence.T).tocoo()
-        self._rows, self._cols, self._signs = signs.row, signs.col, signs.data
         self.dense = n_edges <= DENSE_EIG_MAX_EDGES
-        if self.dense:
-            self._sign_matrix = signs.toarray()
+        if self.dense:  # numpy only: scipy (0.6 s of a process's start-up) is for large graphs
+            incidence = np.zeros((n_edges, self.n))
+            incidence[np.arange(n_edges), self.edges[:, 0]] = 1.0
+            incidence[np.arange(n_edges), self.edges[:, 1]] = -1.0
+            self._sign_matrix = incidence @ incidence.T
+        else:
+            import scipy.sparse as sparse
+
+            rows = np.repeat(np.arange(n_edges), 2)
+            incidence = sparse.csr_matrix((np.tile([1.0, -1.0], n_edges), (rows, self.edges.reshape(-1))),
+                                          shape=(n_edges, self.n))
+            signs = (incidence @ incidence.T).tocoo()
+            self._rows, self._cols, self._signs = signs.row, signs.col, signs.data
         self._v0 = np.ones(n_edges)  # ARPACK's start vector: fixed, so a result never depends on call history
 
     def edge_vectors(self, positions: np.ndarray) -> np.ndarray:
@@ -280,8 +285,11 @@ class RigidityGram:
     def matrices(self, positions: np.ndarray) -> np.ndarray:
         """R R^T of every configuration: positions (m, n, 2) [m] -> (m, l, l) [m^2]."""
         p = self.edge_vectors(positions)
-        sign = self._sign_matrix if self.dense else sparse.coo_matrix(
-            (self._signs, (self._rows, self._cols)), shape=(self.n_edges, self.n_edges)).toarray()
+        if self.dense:
+            sign = self._sign_matrix
+        else:
+            sign = np.zeros((self.n_edges, self.n_edges))
+            np.add.at(sign, (self._rows, self._cols), self._signs)
         return sign * np.einsum("mkc,mjc->mkj", p, p)
 
     def min_eigenvalue(self, positions: np.ndarray) -> np.ndarray:
@@ -304,6 +312,9 @@ class RigidityGram:
         return out
 
     def _sparse_min(self, p: np.ndarray) -> float:
+        import scipy.sparse as sparse
+        import scipy.sparse.linalg as sparse_linalg
+
         vals = self._signs * np.einsum("kc,kc->k", p[self._rows], p[self._cols])
         gram = sparse.csc_matrix((vals, (self._rows, self._cols)), shape=(self.n_edges, self.n_edges))
         try:

@@ -87,14 +87,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")  # no screen; must precede pyplot
-
-import matplotlib.pyplot as plt
 import numpy as np
 import yaml
-from matplotlib.colors import TwoSlopeNorm
 
 from emulator.link import NetworkParams
 from emulator.seeding import REPORT_PHASE, make_rng
@@ -103,7 +97,6 @@ from fleet.control.compensation import compensation_overrides
 from fleet.errors import ConfigError, RuntimeFault, UsageError
 from fleet.log.accounting import percentiles
 from fleet.log.digest import RunDigest
-from fleet.log.figures import DPI
 from fleet.log.layout import summary_path_for
 from fleet.log.reader import FleetLog
 from fleet.log.recorder import read_messages
@@ -963,9 +956,16 @@ def _fmt_margin(x: float | None) -> str:
 
 def write_figures(out: Path, cells: Sequence[Mapping[str, Any]], front: Sequence[Mapping[str, Any]],
                   title: str, heatmap_name: str = "heatmaps.png", frontier_name: str = "frontier.png",
-                  dpi: int = DPI) -> list[Path]:
+                  dpi: int | None = None) -> list[Path]:
     """``heatmaps.png`` (rows: median worst margin, violation rate; one column per law) and
-    ``frontier.png`` (holds-up-to latency vs loss, one line per law)."""
+    ``frontier.png`` (holds-up-to latency vs loss, one line per law); ``dpi`` None: the run
+    figures' (:data:`fleet.log.figures.DPI`)."""
+    # matplotlib here, not at the top: every sweep worker imports this module (0.5 s each)
+    from matplotlib.colors import TwoSlopeNorm
+
+    from fleet.log.figures import DPI, plt
+
+    dpi = DPI if dpi is None else dpi
     out = Path(out)
     panels = _panels(cells)
     several = len({j for _, j in panels}) > 1

@@ -139,18 +139,62 @@ def realise_distances(
     """
     target = distances**2
     scale = float(np.max(distances))
-
-    def residual(flat: np.ndarray) -> np.ndarray:
-        return (edge_function(flat.reshape(n, 2), edges) - target) / scale**2
-
-    from scipy.optimize import least_squares  # here: scipy costs a process 0.6 s of start-up
-
     starts = [guess.reshape(-1)] + [rng.normal(scale=scale, size=2 * n) for _ in range(attempts)]
     for start in starts:
-        sol = least_squares(residual, start, xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=2000)
-        if np.max(np.abs(residual(sol.x))) < 1e-9:
-            return sol.x.reshape(n, 2)
+        flat = _levenberg_marquardt(n, edges, target, scale, np.asarray(start, float))
+        residual = (edge_function(flat.reshape(n, 2), edges) - target) / scale**2
+        if np.max(np.abs(residual)) < 1e-9:
+            return flat.reshape(n, 2)
     return None
+
+
+def _levenberg_marquardt(n: int, edges: np.ndarray, target: np.ndarray, scale: float, start: np.ndarray,
+                         max_steps: int = 500) -> np.ndarray:
+    """Least squares of the scaled squared-distance residuals ``(Phi(p) - d^2) / scale^2`` from
+    ``start`` (flat, 2n): Levenberg-Marquardt with the exact Jacobian ``2 R(p) / scale^2``.
+
+    In numpy rather than scipy's ``least_squares`` (which also estimated the Jacobian by finite
+    differences): importing scipy.optimize cost every process that reads a configuration 0.6 s
+    of start-up. A realisable shape has zero residual, where the steps converge quadratically;
+    the damping (on the diagonal of J^T J) keeps the three rigid motions, along which the
+    residual does not change, from making the normal equations singular.
+    """
+    inv = 1.0 / scale**2
+    x = start.copy()
+
+    def residual_of(flat: np.ndarray) -> np.ndarray:
+        return (edge_function(flat.reshape(n, 2), edges) - target) * inv
+
+    r = residual_of(x)
+    cost = float(r @ r)
+    damping = 1e-3
+    for _ in range(max_steps):
+        if cost < 1e-30:
+            break
+        jac = (2.0 * inv) * rigidity_matrix(x.reshape(n, 2), edges)
+        normal = jac.T @ jac
+        grad = jac.T @ r
+        diag = np.diag(normal).copy() + 1e-12
+        while True:
+            try:
+                step = np.linalg.solve(normal + damping * np.diag(diag), -grad)
+            except np.linalg.LinAlgError:
+                step = None
+            if step is not None:
+                trial = x + step
+                r_trial = residual_of(trial)
+                c_trial = float(r_trial @ r_trial)
+                if c_trial < cost:
+                    break
+            damping *= 4.0
+            if damping > 1e12:
+                return x  # no step lowers the cost: a local minimum
+        small = float(np.linalg.norm(step)) <= 1e-15 * (1.0 + float(np.linalg.norm(x)))
+        x, r, cost = trial, r_trial, c_trial
+        damping = max(damping / 3.0, 1e-12)
+        if small:
+            break
+    return x
 
 
 #: Singular values of R(p*) below this fraction of the largest are taken as zero.

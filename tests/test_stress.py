@@ -47,7 +47,8 @@ def sweeps(tmp_path_factory):
     out = {}
     for name, jobs in (("a", "1"), ("b", "1"), ("c", "2")):
         folder = tmp_path_factory.mktemp(f"stress-{name}")
-        assert main(["--config", LAB, *GRID, "--jobs", jobs, "--out", str(folder), "--quiet"]) == 0
+        figures = [] if name == "a" else ["--no-figures"]  # the figures are checked on a's
+        assert main(["--config", LAB, *GRID, "--jobs", jobs, "--out", str(folder), "--quiet", *figures]) == 0
         out[name] = folder
     return out
 

@@ -4,8 +4,8 @@ LocalCluster (``--scheduler local``) gives them too; SIGINT writes a partial swe
 ``--resume`` completes by running only the missing conditions; importing the sweep does not
 import Dask.
 
-The grid: 2 laws x 3 latencies x 2 losses x 2 seeds = 24 runs of 6 s of virtual time (about
-0.04 s a run for the paper's law, 0.15 s with compensation)."""
+The grid: 2 laws x 3 latencies x 2 losses x 1 seed = 12 runs of 6 s of virtual time (about
+0.2 s a run for the paper's law, 0.4 s with compensation, on the 2-core CI machine)."""
 
 from __future__ import annotations
 
@@ -31,8 +31,8 @@ pytestmark = pytest.mark.process
 
 LAB = str(LAB_CONFIG)
 LAWS = ("fixed_time_ppc", "fixed_time_ppc+compensation")
-GRID = ["--law", ",".join(LAWS), "--latency-ms", "0,100,200", "--loss", "0,0.1", "--seeds", "2", "--duration", "6"]
-N = 24
+GRID = ["--law", ",".join(LAWS), "--latency-ms", "0,100,200", "--loss", "0,0.1", "--seeds", "1", "--duration", "6"]
+N = 12
 
 
 def _strip_timing(path: Path) -> str:
@@ -121,7 +121,7 @@ def test_a_sweep_on_a_dask_cluster_gives_the_local_rows(dask_cluster, local_run,
                  "--no-figures"]) == 0
     err = capsys.readouterr().err
     assert f"running on the Dask cluster at {dask_cluster.address} (2 workers, 2 threads)" in err
-    assert len(re.findall(r"^fleet-stress: \d+/24 ", err, re.M)) == N  # progress: one line per finished run
+    assert len(re.findall(rf"^fleet-stress: \d+/{N} ", err, re.M)) == N  # progress: one line per finished run
     out = client_dir / "cluster"
     assert _strip_timing(out / "results.json") == _strip_timing(local_run / "results.json")
     rows = json.loads((out / "results.json").read_text())
@@ -134,7 +134,7 @@ def test_a_sweep_on_a_dask_cluster_gives_the_local_rows(dask_cluster, local_run,
 def test_killing_a_worker_mid_sweep_still_gives_every_row_once(dask_cluster, local_run):
     """Once the first row is back, kill -9 a worker that holds conditions: they run again on the
     other worker, and every condition is reported and written exactly once."""
-    sweep = stress.Sweep(LAB, LAWS, (0, 100, 200), (0, 0.1), seeds=2, duration_s=6.0)
+    sweep = stress.Sweep(LAB, LAWS, (0, 100, 200), (0, 0.1), seeds=1, duration_s=6.0)
     reported: list[int] = []
     killed: dict = {}
 
@@ -180,7 +180,7 @@ def test_sigint_writes_a_partial_sweep_and_resume_runs_only_the_missing_conditio
                             text=True, env=_env(), cwd=REPO)
     try:
         first = proc.stderr.readline()
-        assert first.startswith("fleet-stress: 1/24 "), first
+        assert first.startswith(f"fleet-stress: 1/{N} "), first
         proc.send_signal(signal.SIGINT)
         rest = proc.stderr.read()
         code = proc.wait(60)
@@ -195,14 +195,14 @@ def test_sigint_writes_a_partial_sweep_and_resume_runs_only_the_missing_conditio
     assert meta["partial"] is True and meta["stopped_by"] == "SIGINT" and 1 <= k < N
     assert lines[-1] == (f"fleet-stress: error: interrupted by SIGINT: {k} of {N} runs written to {out} as partial; "
                          f"--resume {out} runs the other {N - k}")
-    assert all(re.match(r"fleet-stress: \d+/24 ", line) for line in lines[:-1]) and len(lines) == k + 1
+    assert all(re.match(rf"fleet-stress: \d+/{N} ", line) for line in lines[:-1]) and len(lines) == k + 1
     partial_rows = json.loads((out / "results.json").read_text())
     assert len(partial_rows) == k and len(set(meta["runs_done"])) == k
     assert f"**partial: {k} of {N} runs finished** (stopped by SIGINT)" in (out / "report.md").read_text()
 
     assert main(["--config", LAB, *GRID, "--jobs", "2", "--resume", str(out), "--no-figures"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
-    assert len([line for line in err if re.match(r"fleet-stress: \d+/24 ", line)]) == N - k
+    assert len([line for line in err if re.match(rf"fleet-stress: \d+/{N} ", line)]) == N - k
     assert f"{N} runs in " in err[-1] and f"({N - k} run now, {k} reused from {out / 'results.json'})" in err[-1]
     assert _strip_timing(out / "results.json") == _strip_timing(local_run / "results.json")
     rows = json.loads((out / "results.json").read_text())

@@ -380,14 +380,18 @@ _FIELDS = _FLOATS + _INTS + _BOOLS
 
 def _ramp_all(v: np.ndarray, target: np.ndarray, acc, dec):
     """Acceleration, duration and end value of each ramp segment from ``v`` toward ``target``
-    (a sign change decelerates to zero first); ``acc``, ``dec`` broadcast against ``v``."""
+    (a sign change decelerates to zero first); ``acc``, ``dec`` broadcast against ``v``.
+
+    Called with floating-point errors ignored (:func:`advance_all`). On a sign change
+    (``v * target < 0``) the step ``target - v`` has the sign of ``-v``, so one ``copysign``
+    gives the deceleration toward zero and the ramp toward the target alike.
+    """
     d = target - v
     flip = v * target < 0.0
     grow = np.abs(target) > np.abs(v)
-    rate = np.where(flip | ~grow, dec, acc)
-    with np.errstate(invalid="ignore"):
-        a = np.where(flip, -np.copysign(dec, v), np.copysign(rate, d))
-        dur = np.where(flip, np.abs(v), np.abs(d)) / rate
+    rate = np.where(grow & ~flip, acc, dec)
+    a = np.copysign(rate, d)
+    dur = np.abs(np.where(flip, v, d)) / rate
     same = d == 0.0
     a[same] = 0.0
     dur[same] = _INF
@@ -401,7 +405,7 @@ def _settle(vw: np.ndarray, target: np.ndarray, t0: np.ndarray, acc, dec):
     a, dur, end = _ramp_all(vw, target, acc, dec)
     for _ in range(3):  # a sign change is at most two instant steps: to zero, then to the target
         instant = t0 + dur <= t0
-        if not instant.any():
+        if not np.count_nonzero(instant):
             break
         vw = np.where(instant, end, vw)
         a, dur, end = _ramp_all(vw, target, acc, dec)
@@ -417,6 +421,11 @@ def _gl_segment(th, v0, av, w0, aw, dt):
     element on its own number of panels (at most :data:`PANEL_DTHETA` rad of turn each); the
     terms are summed in node order, panel after panel."""
     th, v0, av, w0, aw, dt = np.broadcast_arrays(*(np.asarray(x, float) for x in (th, v0, av, w0, aw, dt)))
+    return _gl_kernel(th, v0, av, w0, aw, dt)
+
+
+def _gl_kernel(th, v0, av, w0, aw, dt):
+    """:func:`_gl_segment` for arrays of one shape."""
     span = np.abs(w0) * dt + 0.5 * np.abs(aw) * dt * dt
     panels = (span / PANEL_DTHETA).astype(np.int64) + 1
     h = dt / panels
@@ -443,32 +452,42 @@ def _segment(th, v0, av, w0, aw, dt):
     (arrays of segments, or scalars): the exact arc when v and w are constant, the exact line for a
     straight ramp, nothing for a turn on the spot, quadrature otherwise."""
     th, v0, av, w0, aw, dt = np.broadcast_arrays(*(np.asarray(x, float) for x in (th, v0, av, w0, aw, dt)))
-    return _segments(th, v0, av, w0, aw, dt)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return _segments(th, v0, av, w0, aw, dt)
 
 
 def _segments(th, v0, av, w0, aw, dt):
-    """:func:`_segment` for arrays of one shape (the kernel, without the broadcasting)."""
-    constant = (av == 0.0) & (aw == 0.0)
-    still = (w0 == 0.0) & (aw == 0.0)  # no turn
-    dx = np.zeros(th.shape)
-    dy = np.zeros(th.shape)
-    if constant.any():
+    """:func:`_segment` for arrays of one shape (the kernel, without the broadcasting; called
+    with floating-point errors ignored)."""
+    no_aw = aw == 0.0
+    constant = (av == 0.0) & no_aw
+    still = (w0 == 0.0) & no_aw  # no turn
+    n_constant = np.count_nonzero(constant)
+    if n_constant == constant.size:  # every segment an arc (or a line, or a rest)
         half = 0.5 * w0 * dt
         h2 = half * half
-        with np.errstate(invalid="ignore", divide="ignore"):
-            sinc = np.where(np.abs(half) < 1e-4, 1.0 - h2 / 6.0 + h2 * h2 / 120.0, np.sin(half) / half)
+        sinc = np.where(np.abs(half) < 1e-4, 1.0 - h2 / 6.0 + h2 * h2 / 120.0, np.sin(half) / half)
+        d = v0 * dt * sinc
+        heading = th + half
+        return d * np.cos(heading), d * np.sin(heading)
+    dx = np.zeros(th.shape)
+    dy = np.zeros(th.shape)
+    if n_constant:
+        half = 0.5 * w0 * dt
+        h2 = half * half
+        sinc = np.where(np.abs(half) < 1e-4, 1.0 - h2 / 6.0 + h2 * h2 / 120.0, np.sin(half) / half)
         d = v0 * dt * sinc
         heading = th + half
         dx = np.where(constant, d * np.cos(heading), dx)
         dy = np.where(constant, d * np.sin(heading), dy)
     line = ~constant & still
-    if line.any():
+    if np.count_nonzero(line):
         d = v0 * dt + 0.5 * av * dt * dt
         dx = np.where(line, d * np.cos(th), dx)
         dy = np.where(line, d * np.sin(th), dy)
     curve = ~constant & ~still & ~((v0 == 0.0) & (av == 0.0))
-    if curve.any():
-        gx, gy = _gl_segment(th, v0, av, w0, aw, np.where(curve, dt, 0.0))
+    if np.count_nonzero(curve):
+        gx, gy = _gl_kernel(th, v0, av, w0, aw, np.where(curve, dt, 0.0))
         dx = np.where(curve, gx, dx)
         dy = np.where(curve, gy, dy)
     return dx, dy
@@ -517,12 +536,23 @@ def advance_all(params: FirmwareParams, s: FirmwareArrays, t: Any, rngs=None, ch
     noisy = params._noisy
     if noisy and rngs is None:
         raise ValueError("odometry noise is on: advance_all() needs one rng per robot")
+    with np.errstate(invalid="ignore", divide="ignore"):  # inf and 0 / 0 are handled by masks
+        return _advance_rows(params, s, target_t, rngs, changes)
+
+
+def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarray, rngs, changes) -> FirmwareArrays:
+    """The loop of :func:`advance_all` (``target_t`` checked, one per row). Every test of a
+    mask is ``count_nonzero``: on the few rows of a small group, numpy's per-call overhead is
+    the whole cost of a step."""
+    n = s.n
+    noisy = params._noisy
     t0 = s.t
     x, y, th, ox, oy, oth = s.x, s.y, s.theta, s.ox, s.oy, s.otheta
     vw = np.vstack((s.v, s.w))
     target = np.vstack((s.target_v, s.target_w))
     acc = np.array([[params.accel_v], [params.accel_w]])
     dec = np.array([[params.decel_v], [params.decel_w]])
+    limit = np.array([[params.v_max], [params.w_max]])
     stopped, wd, cmd_seq, last_cmd_t = s.stopped, s.watchdog_stops, s.cmd_seq, s.last_cmd_t
     deadline = np.where(stopped | s.estopped, _INF, last_cmd_t + params.watchdog_s)
     if changes is not None:
@@ -536,13 +566,15 @@ def advance_all(params: FirmwareParams, s: FirmwareArrays, t: Any, rngs=None, ch
         landing = None
     while True:
         while landing is not None:
-            lands = (landing <= t0) & (landing <= target_t)
-            if not lands.any():
+            lands = landing <= t0  # (t0 never passes target_t)
+            if not np.count_nonzero(lands):
                 break
             # a command lands (as command_all): targets clamped, seq, the watchdog revived
             j = np.minimum(nxt, width - 1)
-            target = np.where(lands, np.vstack((np.clip(c_v[rows, j], -params.v_max, params.v_max),
-                                                np.clip(c_w[rows, j], -params.w_max, params.w_max))), target)
+            new_target = np.empty((2, n))
+            new_target[0] = c_v[rows, j]
+            new_target[1] = c_w[rows, j]
+            target = np.where(lands, np.minimum(np.maximum(new_target, -limit), limit), target)
             cmd_seq = np.where(lands, c_seq[rows, j], cmd_seq)
             last_cmd_t = np.where(lands, t0, last_cmd_t)
             stopped = stopped & ~lands
@@ -550,17 +582,17 @@ def advance_all(params: FirmwareParams, s: FirmwareArrays, t: Any, rngs=None, ch
             nxt = nxt + lands
             landing = np.where(nxt < width, c_t[rows, np.minimum(nxt, width - 1)], _INF)
         expired = deadline <= t0
-        if expired.any():
+        if np.count_nonzero(expired):
             target = np.where(expired, 0.0, target)
             stopped = stopped | expired
             wd = wd + expired
             deadline = np.where(expired, _INF, deadline)
         vw, a, dur, end = _settle(vw, target, t0, acc, dec)
         moving = t0 < target_t
-        if not moving.any():
+        if not np.count_nonzero(moving):
             break
         ramp_end = t0 + dur
-        t_end = np.minimum(np.minimum(target_t, deadline), ramp_end.min(axis=0))
+        t_end = np.minimum(np.minimum(target_t, deadline), np.minimum(ramp_end[0], ramp_end[1]))
         if landing is not None:
             t_end = np.minimum(t_end, landing)
         t_end = np.where(moving, t_end, t0)

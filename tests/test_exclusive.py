@@ -317,8 +317,14 @@ def test_frozen_agent_stop_policy(tmp_path):
 def test_frozen_agent_continue_policy(tmp_path):
     """``max_state_age_s: 0.5``: the neighbours are pulled towards the frozen robot's stale pose
     until it is noticed, and in the first seconds of the lab run (the law's transient) a whole
-    second of that can break a neighbour's bound (3 of 6 trials with the default 1 s)."""
-    fleet, port, ctl = _frozen_run(tmp_path, "continue", 7.0, max_state_age_s=0.5)
+    second of that can break a neighbour's bound (3 of 6 trials with the default 1 s).
+
+    ``on_breach: continue``, as in the stop-policy test, to see the agent-loss policy alone: what
+    is checked is the others' bounds at every tick. The thawed robot's own edges are not: it comes
+    back where its firmware took it during the freeze, and once in a while (1 full suite in 5 on
+    the 2-core machine) its edge then breaks a bound, which under the default ``on_breach: stop``
+    ends the run as ``breach`` (the governing rule, tested in tests/test_breach_policy.py)."""
+    fleet, port, ctl = _frozen_run(tmp_path, "continue", 7.0, max_state_age_s=0.5, on_breach="continue")
     try:
         ctl.wait_running()
         time.sleep(1.5)

@@ -129,6 +129,8 @@ class RuntimeConfig:
     on_breach : "stop", "hold" or "continue" (:data:`BREACH_POLICIES`); None: the command's
         default (:meth:`breach_policy`).
     stop_timeout_s : longest wait at the end of a run for every robot to report it stopped [s].
+    claim_window_s : how long the controller claims the fleet before it spawns agents or drives
+        [s] (:mod:`fleet.run.claim`: long enough for a claim token to reach every session).
     """
 
     listen: tuple[str, ...] = ()
@@ -137,6 +139,7 @@ class RuntimeConfig:
     max_state_age_s: float = 1.0
     on_breach: str | None = None
     stop_timeout_s: float = 3.0
+    claim_window_s: float = 0.5
 
     def breach_policy(self, default: str) -> str:
         """``on_breach``, or ``default`` (the command's) when the configuration leaves it unset."""
@@ -552,7 +555,7 @@ def _check_reference_finite(reference: Reference, duration: float) -> None:
 def _runtime(value: Any) -> RuntimeConfig:
     value = _mapping(value if value is not None else {}, "runtime")
     check_keys(value, ("listen", "startup_timeout_s", "on_agent_loss", "max_state_age_s", "on_breach",
-                       "stop_timeout_s"), "runtime")
+                       "stop_timeout_s", "claim_window_s"), "runtime")
     listen = value.get("listen", [])
     if isinstance(listen, str):
         listen = [listen]
@@ -567,7 +570,8 @@ def _runtime(value: Any) -> RuntimeConfig:
     if on_breach is not None and on_breach not in BREACH_POLICIES:
         raise ConfigError("runtime.on_breach", f"expected one of {', '.join(BREACH_POLICIES)}", on_breach)
     stop_timeout = _number(value.get("stop_timeout_s", 3.0), "runtime.stop_timeout_s", positive=True)
-    return RuntimeConfig(tuple(listen), timeout, policy, max_age, on_breach, stop_timeout)
+    claim_window = _number(value.get("claim_window_s", 0.5), "runtime.claim_window_s", positive=True)
+    return RuntimeConfig(tuple(listen), timeout, policy, max_age, on_breach, stop_timeout, claim_window)
 
 
 def _check_assumption_1(robots, formation: FormationSpec, ppc: PPCParams) -> None:

@@ -72,16 +72,25 @@ def lab_raw() -> dict[str, Any]:
     return copy.deepcopy(_FALLBACK_LAB)
 
 
+#: ``runtime.claim_window_s`` of the configurations tests write: a controller's claim of the fleet
+#: waits this long before it spawns agents (the default, 0.5 s, is for a LAN; tokens cross loopback
+#: in milliseconds). tests/test_exclusive.py, which tests the claim, keeps the default.
+TEST_CLAIM_WINDOW_S = 0.1
+
+
 def write_config(directory: Path, name: str = "test.yaml", *, network: Mapping[str, Any] | None = None,
                  fleet_id: str | None = None, **top_level: Any) -> Path:
-    """Write a copy of the lab config with a ``network`` block and top-level overrides."""
+    """Write a copy of the lab config with a ``network`` block and top-level overrides (a
+    ``runtime`` block is merged with ``claim_window_s`` = :data:`TEST_CLAIM_WINDOW_S`)."""
     raw = lab_raw()
     raw.pop("network", None)
     if network is not None:
         raw["network"] = dict(network)
     if fleet_id is not None:
         raw["fleet_id"] = fleet_id
+    runtime = top_level.pop("runtime", None)
     raw.update(top_level)
+    raw["runtime"] = {"claim_window_s": TEST_CLAIM_WINDOW_S, **(raw.get("runtime") or {}), **(runtime or {})}
     path = directory / name
     path.write_text(yaml.safe_dump(raw, sort_keys=False))
     return path

@@ -2,6 +2,9 @@
 
 import copy
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +14,7 @@ from numpy.testing import assert_allclose
 from fleet.config import load_config, parse_config
 from fleet.control.rigidity import laman_redundant_edge, rigidity_matrix
 from fleet.errors import ConfigError
+from fleet.run.claim import CLAIM_WINDOW_S
 
 LAB = yaml.safe_load(open("configs/lab.yaml"))
 
@@ -42,6 +46,25 @@ def test_desired_shape_is_realised():
     e = config.formation.edges
     assert_allclose(np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1), config.formation.distances, atol=1e-8)
     assert np.linalg.matrix_rank(rigidity_matrix(p, e)) == 2 * 5 - 3
+
+
+def test_shapes_are_realised_from_a_poor_guess_and_without_scipy():
+    """The Levenberg-Marquardt search finds the pentagon's shape from collinear start poses (the
+    guess is rank-deficient there), and reading a configuration does not import scipy (0.6 s of
+    every process's start-up)."""
+    from fleet.control.rigidity import realise_distances
+
+    config = load_config("configs/pentagon.yaml")
+    e, d = config.formation.edges, config.formation.distances
+    guess = np.column_stack((np.arange(5.0), np.zeros(5)))
+    p = realise_distances(5, e, d, guess, np.random.default_rng(0))
+    assert p is not None
+    assert_allclose(np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1), d, rtol=0, atol=1e-8)
+    code = ("import sys; from fleet.config import load_config; c = load_config('configs/lab.yaml'); "
+            "print(c.runtime.claim_window_s, sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1]).stdout.split(maxsplit=1)
+    assert float(out[0]) == CLAIM_WINDOW_S and out[1].strip() == "[]"
 
 
 def test_rigidity_matrix_is_half_the_jacobian_of_the_edge_function():

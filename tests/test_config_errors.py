@@ -201,6 +201,8 @@ BAD: list[tuple[str, str | bytes, str]] = [
     ("beta-rate-negative", lab_text((f"{PPC}.beta_theta.rate", -0.03)), rf"^{PPC}\.beta_theta\.rate: expected a positive number"),
     ("startup-timeout-zero", lab_text(("runtime.startup_timeout_s", 0)), r"^runtime\.startup_timeout_s: expected a positive number"),
     ("stop-timeout-zero", lab_text(("runtime.stop_timeout_s", 0)), r"^runtime\.stop_timeout_s: expected a positive number"),
+    ("claim-window-negative", lab_text(("runtime.claim_window_s", -0.5)),
+     r"^runtime\.claim_window_s: expected a positive number"),
     ("model-watchdog-zero", lab_text(("robot_model", {"watchdog_s": 0.0})), r"^robot_model\.watchdog_s"),
     ("model-report-period-negative", lab_text(("robot_model", {"report_period_s": -0.1})), r"^robot_model\.report_period_s"),
     ("mu-zero", lab_text((f"{PPC}.mu", 0)), rf"^{PPC}\.mu: expected a positive number"),

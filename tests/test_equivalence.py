@@ -27,7 +27,6 @@ from fleet.log.recorder import McapRecorder, read_messages
 from fleet.log.runlog import McapRunLog
 from fleet.net import wire
 from fleet.net.samples import SampleQueue
-from fleet.run.claim import CLAIM_WINDOW_S
 from fleet.run.realtime import RealtimeRun, RunOptions
 from fleet.run.virtual import VirtualClock, run_virtual, synthesize_log
 from robot_agent.cli import AgentLoop
@@ -257,7 +256,7 @@ def _commands(contents, fleet_id: str, robot_ids) -> dict[int, list[tuple]]:
 
 def realtime_in_virtual_time(config, duration_s: float, path) -> dict:
     """RealtimeRun's own code path on the stand-in Zenoh and a virtual clock (its claim of the
-    fleet takes the first CLAIM_WINDOW_S: the agents start then, as in :func:`virtual`)."""
+    fleet takes the first ``runtime.claim_window_s``: the agents start then, as in :func:`virtual`)."""
     net, world = Network(), World()
     clock = VirtualClock(world, 0.0)
     agents = Agents(config, net, world)
@@ -272,7 +271,7 @@ def realtime_in_virtual_time(config, duration_s: float, path) -> dict:
 
 def virtual(config, **kwargs):
     """run_virtual with its agents starting when the real-time path's do (after the claim)."""
-    return run_virtual(config, t_start=CLAIM_WINDOW_S, **kwargs)
+    return run_virtual(config, t_start=config.runtime.claim_window_s, **kwargs)
 
 
 def virtual_run_logged(config, duration_s: float, path) -> dict:

@@ -37,7 +37,7 @@ from fleet.log.recorder import read_messages
 from fleet.net import wire
 from fleet.net.samples import SampleQueue, WallClock
 from fleet.net.transport import zenoh_config
-from fleet.run.claim import ControlClaim, claim_verdict
+from fleet.run.claim import CLAIM_WINDOW_S, ControlClaim, claim_verdict
 
 #: Simultaneous-start trials of the process test (each about 7 s on this 2-core machine; the
 #: README's figure is FLEET_CLAIM_TRIALS=10).
@@ -153,7 +153,8 @@ class Agents:
 def lab(tmp_path, router):
     """A fleet of three robots behind the router: its config, and controllers to start on it."""
     fleet = unique_fleet_id("ex")
-    config = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=5.0, zenoh={"mode": "client"})
+    config = write_config(tmp_path, network=PERFECT, fleet_id=fleet, duration_s=5.0, zenoh={"mode": "client"},
+                          runtime={"claim_window_s": CLAIM_WINDOW_S})  # the claim as a lab has it
     agents = Agents(config, router.endpoint, tmp_path / "agents.stderr")
     started: list[Controller] = []
 

@@ -63,7 +63,7 @@ from fleet.net import wire
 from fleet.net.samples import STOP_SIGNALS, Clock, Received, StopFlag, WallClock, streaming_gc
 from fleet.net.transport import ChannelQueue, declare_realtime_publisher, zenoh_error_text
 from fleet.run.agents import AGENT_GRACE_S, AgentProcesses
-from fleet.run.claim import CLAIM_WINDOW_S, ControlClaim
+from fleet.run.claim import ControlClaim
 from fleet.run.core import ControllerCore
 from fleet.run.live import LiveOptions, LiveView, open_live
 from fleet.run.loop import TAG_ALIVE, TAG_GONE, ControlLoop, LoopOutcome, LoopSettings, TickRecord
@@ -261,8 +261,6 @@ class RunOptions:
     status : show the live status line (only if stderr is a terminal).
     verbose : start and end lines on stderr.
     live : the Foxglove live view's address and rate (:mod:`fleet.run.live`); None: off.
-    claim_window_s : how long the controller claims the fleet before it drives [s]
-        (:mod:`fleet.run.claim`).
     """
 
     duration_s: float
@@ -276,7 +274,6 @@ class RunOptions:
     listen: tuple[str, ...] = ()
     robots_per_agent: int = 1
     live: LiveOptions | None = None
-    claim_window_s: float = CLAIM_WINDOW_S
     agent_zenoh_config: str | None = None
     agent_zenoh_mode: str | None = None
 
@@ -414,7 +411,7 @@ class RealtimeRun:
         opts, config = self.options, self.config
         samples = ChannelQueue(self.clock)
         with (self.open_session(opts.zenoh_conf) as session,
-              ControlClaim(session, config.fleet_id, self.clock, opts.claim_window_s) as claim):
+              ControlClaim(session, config.fleet_id, self.clock, config.runtime.claim_window_s) as claim):
             refusal = claim.acquire()  # before any agent is spawned or any command sent
             if refusal is not None:
                 return self._fault_result("controller", refusal)

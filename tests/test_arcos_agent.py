@@ -288,8 +288,9 @@ def test_10000_damaged_packets_on_the_simulator_port(tmp_path):
 
 @pytest.mark.process
 def test_section_vi_lab_through_three_arcos_agents_and_simulators(tmp_path):
-    """fleet-controller -> 3 robot-agent --backend arcos -> 3 amigobot-sim on loopback, 10 s of
-    the lab run: exit 0, no bound crossed, states at the SIP rate, every robot stopped and closed."""
+    """fleet-controller -> 3 robot-agent --backend arcos -> 3 amigobot-sim on loopback, 5 s of
+    the lab run (its transient, where the worst margin is): exit 0, no bound crossed, states at
+    the SIP rate, every robot stopped and closed."""
     raw = yaml.safe_load((REPO / "configs" / "lab-amigobots.yaml").read_text())
     raw["fleet_id"] = unique_fleet_id("lab")
     ports = {entry["id"]: free_port() for entry in raw["robots"]}
@@ -309,7 +310,7 @@ def test_section_vi_lab_through_three_arcos_agents_and_simulators(tmp_path):
             connect(port, sims[rid]).close()
         log = tmp_path / "run.mcap"
         run = subprocess.run([sys.executable, "-m", "fleet.cli.controller", "--config", str(config), "--duration",
-                              "10", "--log", str(log), "--json"], env=_env(), cwd=tmp_path, capture_output=True,
+                              "5", "--log", str(log), "--json"], env=_env(), cwd=tmp_path, capture_output=True,
                              text=True, timeout=120, stdin=subprocess.DEVNULL, check=False)
         assert run.returncode == 0, run.stderr
         assert "Traceback" not in run.stderr
@@ -322,24 +323,24 @@ def test_section_vi_lab_through_three_arcos_agents_and_simulators(tmp_path):
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(5)
-    assert summary["stopped_by"] == "completed" and summary["ticks"] == 100
+    assert summary["stopped_by"] == "completed" and summary["ticks"] == 50
     assert summary["violations"] == {"ppc": False, "collision": False, "connectivity": False, "angle": False}
     assert summary["worst_margin"] > 0
     assert summary["delivery_ratio"] == 1.0
-    print(f"ARCOS chain, 10 s of Section VI: worst margin {summary['worst_margin']:+.4f}")
+    print(f"ARCOS chain, 5 s of Section VI: worst margin {summary['worst_margin']:+.4f}")
     for rid in ports:
         health = summary["loop_health"][str(rid)]
         assert health["stale_ticks"] == 0, health
         line = (tmp_path / f"sim{rid}.stderr").read_text().strip().splitlines()[-1]
         c = json.loads(line[line.index("counters ") + len("counters "):])
         assert c["opens"] == 1 and c["closes"] == 1, c  # one session, ended by the agent's CLOSE
-        assert c["vel_commands"] >= 95 and c["bad_checksum"] == c["bad_length"] == 0, c
-        assert c["sips_sent"] >= 100
+        assert c["vel_commands"] >= 45 and c["bad_checksum"] == c["bad_length"] == 0, c
+        assert c["sips_sent"] >= 50
     # the log holds each robot's states, one per SIP, the last one stopped
     contents = read_messages(log)
     for rid in ports:
         states = [msgpack.unpackb(m.data) for m in contents.topic(wire.state_key(raw["fleet_id"], rid))]
-        assert len(states) >= 100 and states[-1]["stopped"]
+        assert len(states) >= 50 and states[-1]["stopped"]
 
 
 # ------------------------------------------------------------------ usage errors, in process

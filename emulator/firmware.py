@@ -429,8 +429,8 @@ def _gl_kernel(th, v0, av, w0, aw, dt):
     span = np.abs(w0) * dt + 0.5 * np.abs(aw) * dt * dt
     panels = (span / PANEL_DTHETA).astype(np.int64) + 1
     h = dt / panels
-    sx = np.zeros(th.shape)
-    sy = np.zeros(th.shape)
+    # the running sums of x and y stacked: (2, ..., 1 + nodes), the first column the sum so far
+    terms = np.zeros((2, *th.shape, 1 + _GL_U.size))
     hc, v0c, avc, w0c, awc, thc = h[..., None], v0[..., None], av[..., None], w0[..., None], aw[..., None], th[..., None]
     for k in range(int(panels.max()) if panels.size else 0):
         s = k * hc + _GL_U * hc
@@ -441,10 +441,11 @@ def _gl_kernel(th, v0, av, w0, aw, dt):
             outside = (k >= panels)[..., None]
             cx = np.where(outside, 0.0, cx)
             cy = np.where(outside, 0.0, cy)
-        for node in range(_GL_U.size):  # in node order, as one robot sums them
-            sx = sx + cx[..., node]
-            sy = sy + cy[..., node]
-    return sx * h, sy * h
+        terms[0, ..., 1:] = cx
+        terms[1, ..., 1:] = cy
+        # in node order, as one robot sums them: accumulate adds left to right, one term at a time
+        terms[..., 0] = np.add.accumulate(terms, axis=-1)[..., -1]
+    return terms[0, ..., 0] * h, terms[1, ..., 0] * h
 
 
 def _segment(th, v0, av, w0, aw, dt):

@@ -178,6 +178,23 @@ def test_pairs_fitted_together_give_each_its_own_sample():
     assert together.downlink_s()[3] == together.uplink_s()[3]  # no sample yet: the uplink estimate
 
 
+def test_a_large_fleet_fits_each_robots_pairs_at_most_every_n_over_the_budget_seconds():
+    """Reports 0.1 s apart, each with one new command: a fleet of 3 queues every pair, one of
+    100 every other (100 / 500 fits a second = 0.2 s), one of 1,000 one in 20."""
+    params = FirmwareParams.amigobot()
+    assert DelayEstimators.MAX_PAIRS_PER_S == 500.0
+    for n, expected in ((3, 10), (100, 5), (1000, 1)):
+        est = DelayEstimators(n, params, CompensationParams(enabled=True))
+        history = CommandHistory(n)
+        queued = 0
+        for k in range(11):  # reports at 0.0 .. 1.0 s reflecting commands 1 .. 11
+            history.record(np.full(n, k + 1), 0.1 * k - 0.05, np.full(n, 0.1), np.zeros(n))
+            before = est.queued
+            est.on_state(0, 0.1 * k + 0.01, wire.State(k, 0.1 * k, 0.0, 0.0, 0.0, 0.1, 0.0, k + 1, False), history)
+            queued += est.queued - before
+        assert queued == expected, (n, queued)
+
+
 def _estimates(config, duration):
     """Run with compensation; return (last tick's CompensationInfo, true down/up delays per robot [s])."""
     outs = []

@@ -56,6 +56,10 @@ be before it is taken as lost. Against the link model's own delays, single sampl
 (to microseconds) on the AmigoBot, and the median is within a few ms of the mean delay of a
 50 +- 10 ms link (tests/test_compensation.py).
 
+*A large fleet* fits each robot's pairs at most every ``n / MAX_PAIRS_PER_S`` seconds
+(:attr:`DelayEstimators.MAX_PAIRS_PER_S`, 500 fits a second for the fleet): below 50 robots every
+pair is fitted, as above; at 100 robots every other one.
+
 *Uplink.* ``up`` is the median of ``tr - stamp`` over the last ``window`` reports. Before the
 first downlink sample ``delta`` is ``initial_downlink_ms`` if given, else ``up`` (symmetric
 link, shared clock).
@@ -402,6 +406,9 @@ class DelayEstimators:
         self._down_next = np.zeros(self.n, np.int64)  # samples ever taken (the ring's write position)
         self._up_next = np.zeros(self.n, np.int64)
         self._prev: list[wire.State | None] = [None] * self.n
+        # a robot's pairs are fitted at most every n / MAX_PAIRS_PER_S seconds of its stamps
+        self._min_gap = self.n / self.MAX_PAIRS_PER_S
+        self._last_pair = np.full(self.n, -np.inf)
         self._jobs: list[tuple] = []
         self._waited = 0  # calls of due() since the queue was last emptied
         self._inv_v = 1.0 / settings.velocity_resolution
@@ -470,11 +477,20 @@ class DelayEstimators:
         lo, hi = prev.stamp - last.t, state.stamp - last.t
         if not hi > lo:
             return
+        if state.stamp - self._last_pair[k] < self._min_gap - 1e-3:  # (1 ms: stamps 0.1 s apart add up inexactly)
+            return  # this robot had its share of the fleet's fits lately (a large fleet only)
+        self._last_pair[k] = state.stamp
         self._jobs.append((k, prev, state, executing, last, lo, hi))
 
     @property
     def queued(self) -> int:
         return len(self._jobs)
+
+    #: The fleet's fits per second at most: each robot's report pairs are fitted at most every
+    #: ``n / MAX_PAIRS_PER_S`` s (a fit costs about 0.15 ms of firmware replays). Below 50 robots
+    #: every pair of the AmigoBot's 10 Hz reports is fitted; 100 robots fit every other one (the
+    #: 31-sample window then spans about 6 s), 1,000 robots one every 2 s.
+    MAX_PAIRS_PER_S = 500.0
 
     #: :meth:`due` fits the queued pairs once this many are waiting (a search costs about the
     #: same for 1 pair as for 16: its price is numpy's per-call overhead) ...

@@ -33,10 +33,12 @@ Each report cycle of a robot produces, at the report time ``tr``:
 - one ``truth`` message (true pose, not delayed), published at ``tr``;
 - one ``link`` batch (the robot's events since its previous batch, this report's uplink
   events included), published at ``tr`` when :data:`fleet.net.wire.LINK_BATCH_PERIOD_S` has passed since the
-  robot's previous batch, when no command arrived since the previous report (the controller
-  paused or ended its run), or when the events hold one that is not routine traffic
-  (anything but :data:`ROUTINE_EVENTS`: a refusal, a watchdog stop, an e-stop), and
-  otherwise kept for the next report. Link batches feed only the log and its accounting, so batching them costs no
+  robot's previous batch (a group's robots take turns: robot id i's first batch at its report
+  i - 1, modulo the reports in a period, so a fleet's batches are spread over the period), when no
+  command arrived since the previous report (the controller paused or ended its run), or when the
+  events hold one that is not routine traffic (anything but :data:`ROUTINE_EVENTS`: a refusal, a
+  watchdog stop, an e-stop), and otherwise kept for the next report. Link batches feed only the
+  log and its accounting, so batching them costs no
   control: at 1,000 robots it takes 8,000 of the 30,000 messages a second off the controller.
 
 Events (maps ``{t, event, seq, ...}`` in link batches; ``seq`` is the command's, or the state
@@ -219,7 +221,14 @@ class AgentCore:
         self._first_report = float(self._next_report.min())
         self._state_seq = np.zeros(n, np.int64)
         self._events: list[list[dict[str, Any]]] = [[] for _ in range(n)]
-        self._link_due = self.start_times.copy()  # a routine batch goes out at a report from then on
+        # a routine batch goes out at a report from then on: robot id i's first at its report
+        # (i - 1) modulo the reports in a batch period, so a fleet's batches are spread over the
+        # period rather than all due at one report (at 100 robots, that burst on the agents made
+        # every tenth controller tick twice as long); by id, so a robot's stream does not depend
+        # on the group it is in
+        slots = max(1, round(LINK_BATCH_PERIOD_S / firmware.report_period_s))
+        turn = (np.array(self.robot_ids, np.int64) - 1) % slots
+        self._link_due = self.start_times + turn * firmware.report_period_s
         self._received_at_report = np.zeros(n, np.int64)  # commands received up to the last report
         self._outbox: list[tuple[int, str, bytes, Any]] = []
         self._counts = {name: np.zeros(n, np.int64) for name in COUNTERS}

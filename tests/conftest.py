@@ -186,6 +186,27 @@ def run_python(code: str, *args: str, **kwargs: Any) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", code, *args], env=_env(), cwd=REPO, **kwargs)
 
 
+def agent_children(parent: int) -> dict[int, list[str]]:
+    """pid -> command line of every robot-agent process whose parent is ``parent`` (from /proc;
+    one robot or a group)."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(") ", 1)[1].split()[1])
+            if ppid != parent:
+                continue
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                argv = f.read().decode().split("\0")
+        except (OSError, IndexError, ValueError):
+            continue
+        if "robot_agent.cli" in argv:
+            found[int(entry)] = argv
+    return found
+
+
 def wait_until(predicate, timeout: float, interval: float = 0.02) -> bool:
     """Poll ``predicate()`` until true or ``timeout`` s; returns its last value."""
     deadline = time.monotonic() + timeout

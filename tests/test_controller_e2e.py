@@ -18,7 +18,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from conftest import REPO, endpoint, free_port, unique_fleet_id, wait_until, write_config
+from conftest import REPO, agent_children, endpoint, free_port, unique_fleet_id, wait_until, write_config
 from mcap.reader import make_reader
 
 from fleet.cli.controller import main
@@ -94,23 +94,8 @@ class Controller:
 
 
 def agents_of(parent: int) -> dict[int, int]:
-    """robot id -> pid of the robot-agent children of ``parent`` (from /proc)."""
-    found = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                ppid = int(f.read().rsplit(") ", 1)[1].split()[1])
-            if ppid != parent:
-                continue
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                argv = f.read().decode().split("\0")
-        except (OSError, IndexError, ValueError):
-            continue
-        if "robot_agent.cli" in argv:
-            found[int(argv[argv.index("--id") + 1])] = int(entry)
-    return found
+    """robot id -> pid of the one-robot robot-agent children of ``parent`` (from /proc)."""
+    return {int(argv[argv.index("--id") + 1]): pid for pid, argv in agent_children(parent).items() if "--id" in argv}
 
 
 def gone(pid: int) -> bool:

@@ -24,7 +24,7 @@ from pathlib import Path
 import msgpack
 import pytest
 import yaml
-from conftest import REPO, lab_raw, unique_fleet_id, wait_until
+from conftest import REPO, agent_children, lab_raw, unique_fleet_id, wait_until
 from mcap.reader import make_reader
 from test_controller_e2e import gone
 
@@ -417,21 +417,8 @@ def _grid_config(tmp_path: Path, n: int = 20) -> Path:
 
 
 def agents_of(parent: int) -> set[int]:
-    """pids of the robot-agent children of ``parent`` (from /proc; grouped agents too)."""
-    found = set()
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                ppid = int(f.read().rsplit(") ", 1)[1].split()[1])
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                argv = f.read().decode().split("\0")
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == parent and "robot_agent.cli" in argv:
-            found.add(int(entry))
-    return found
+    """pids of the robot-agent children of ``parent`` (grouped agents too)."""
+    return set(agent_children(parent))
 
 
 def _env() -> dict[str, str]:

@@ -457,6 +457,17 @@ def _segment(th, v0, av, w0, aw, dt):
         return _segments(th, v0, av, w0, aw, dt)
 
 
+def _arcs(th, v0, w0, dt):
+    """The exact displacement over ``dt`` at constant v0 and w0 (a chord of the arc; a line when
+    w0 = 0), with a series for sin(x)/x near zero."""
+    half = 0.5 * w0 * dt
+    h2 = half * half
+    sinc = np.where(np.abs(half) < 1e-4, 1.0 - h2 / 6.0 + h2 * h2 / 120.0, np.sin(half) / half)
+    d = v0 * dt * sinc
+    heading = th + half
+    return d * np.cos(heading), d * np.sin(heading)
+
+
 def _segments(th, v0, av, w0, aw, dt):
     """:func:`_segment` for arrays of one shape (the kernel, without the broadcasting; called
     with floating-point errors ignored)."""
@@ -464,23 +475,14 @@ def _segments(th, v0, av, w0, aw, dt):
     constant = (av == 0.0) & no_aw
     still = (w0 == 0.0) & no_aw  # no turn
     n_constant = np.count_nonzero(constant)
-    if n_constant == constant.size:  # every segment an arc (or a line, or a rest)
-        half = 0.5 * w0 * dt
-        h2 = half * half
-        sinc = np.where(np.abs(half) < 1e-4, 1.0 - h2 / 6.0 + h2 * h2 / 120.0, np.sin(half) / half)
-        d = v0 * dt * sinc
-        heading = th + half
-        return d * np.cos(heading), d * np.sin(heading)
+    if n_constant == constant.size:  # every segment an arc (or a line, or a rest): no masks
+        return _arcs(th, v0, w0, dt)
     dx = np.zeros(th.shape)
     dy = np.zeros(th.shape)
     if n_constant:
-        half = 0.5 * w0 * dt
-        h2 = half * half
-        sinc = np.where(np.abs(half) < 1e-4, 1.0 - h2 / 6.0 + h2 * h2 / 120.0, np.sin(half) / half)
-        d = v0 * dt * sinc
-        heading = th + half
-        dx = np.where(constant, d * np.cos(heading), dx)
-        dy = np.where(constant, d * np.sin(heading), dy)
+        ax, ay = _arcs(th, v0, w0, dt)
+        dx = np.where(constant, ax, dx)
+        dy = np.where(constant, ay, dy)
     line = ~constant & still
     if np.count_nonzero(line):
         d = v0 * dt + 0.5 * av * dt * dt

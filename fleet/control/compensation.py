@@ -406,8 +406,9 @@ class DelayEstimators:
         self._down_next = np.zeros(self.n, np.int64)  # samples ever taken (the ring's write position)
         self._up_next = np.zeros(self.n, np.int64)
         self._prev: list[wire.State | None] = [None] * self.n
-        # a robot's pairs are fitted at most every n / MAX_PAIRS_PER_S seconds of its stamps
-        self._min_gap = self.n / self.MAX_PAIRS_PER_S
+        # a robot's pairs are fitted at most every n / MAX_PAIRS_PER_S seconds of its stamps, to
+        # within half a report period (stamps lie on the report grid, give or take their jitter)
+        self._min_gap = self.n / self.MAX_PAIRS_PER_S - 0.5 * params.report_period_s
         self._last_pair = np.full(self.n, -np.inf)
         self._jobs: list[tuple] = []
         self._waited = 0  # calls of due() since the queue was last emptied
@@ -477,7 +478,7 @@ class DelayEstimators:
         lo, hi = prev.stamp - last.t, state.stamp - last.t
         if not hi > lo:
             return
-        if state.stamp - self._last_pair[k] < self._min_gap - 1e-3:  # (1 ms: stamps 0.1 s apart add up inexactly)
+        if state.stamp - self._last_pair[k] < self._min_gap:
             return  # this robot had its share of the fleet's fits lately (a large fleet only)
         self._last_pair[k] = state.stamp
         self._jobs.append((k, prev, state, executing, last, lo, hi))
@@ -487,7 +488,8 @@ class DelayEstimators:
         return len(self._jobs)
 
     #: The fleet's fits per second at most: each robot's report pairs are fitted at most every
-    #: ``n / MAX_PAIRS_PER_S`` s (a fit costs about 0.15 ms of firmware replays). Below 50 robots
+    #: ``n / MAX_PAIRS_PER_S`` s, to within half a report period (a fit costs about 0.15 ms of
+    #: firmware replays). Below 50 robots
     #: every pair of the AmigoBot's 10 Hz reports is fitted; 100 robots fit every other one (the
     #: 31-sample window then spans about 6 s), 1,000 robots one every 2 s.
     MAX_PAIRS_PER_S = 500.0

@@ -393,10 +393,7 @@ def _ramp_all(v: np.ndarray, target: np.ndarray, acc, dec):
     a = np.copysign(rate, d)
     dur = np.abs(np.where(flip, v, d)) / rate
     same = d == 0.0
-    a[same] = 0.0
-    dur[same] = _INF
-    end = np.where(flip, 0.0, target)
-    return a, dur, end
+    return np.where(same, 0.0, a), np.where(same, _INF, dur), np.where(flip, 0.0, target)
 
 
 def _settle(vw: np.ndarray, target: np.ndarray, t0: np.ndarray, acc, dec):
@@ -489,24 +486,33 @@ def _segments(th, v0, av, w0, aw, dt):
         dx = np.where(line, d * np.cos(th), dx)
         dy = np.where(line, d * np.sin(th), dy)
     curve = ~constant & ~still & ~((v0 == 0.0) & (av == 0.0))
-    if np.count_nonzero(curve):
-        gx, gy = _gl_kernel(th, v0, av, w0, aw, np.where(curve, dt, 0.0))
-        dx = np.where(curve, gx, dx)
-        dy = np.where(curve, gy, dy)
+    if np.count_nonzero(curve):  # quadrature on the curves only (each element is its own sum)
+        at = np.flatnonzero(curve)
+        gx, gy = _gl_kernel(*(a.ravel()[at] for a in (th, v0, av, w0, aw, dt)))
+        dx.ravel()[at] = gx
+        dy.ravel()[at] = gy
     return dx, dy
 
 
-def _noise(params: FirmwareParams, rngs, rows, dx, dy, dth, ds) -> None:
-    """Perturb the odometric displacement of the moving rows (in place), each robot drawing from
-    its own generator in the one-robot order: distance first, then heading."""
+def _noise(params: FirmwareParams, rngs, rows, dth, ds) -> np.ndarray:
+    """The odometry's errors over one step of the moving rows: the factor on each row's
+    odometric displacement (1 where none), returned, and the heading error added to ``dth`` in
+    place; each robot draws from its own generator in the one-robot order: distance first,
+    then heading."""
+    scale = np.ones(dth.shape)
     for k in rows.tolist():
         rng = rngs[k]
         if params.odom_noise_v > 0.0 and ds[k] > 0.0:
-            scale = 1.0 + params.odom_noise_v * float(rng.standard_normal()) / math.sqrt(ds[k])
-            dx[k] *= scale
-            dy[k] *= scale
+            scale[k] = 1.0 + params.odom_noise_v * float(rng.standard_normal()) / math.sqrt(ds[k])
         if params.odom_noise_w > 0.0 and dth[k] != 0.0:
             dth[k] += params.odom_noise_w * math.sqrt(abs(dth[k])) * float(rng.standard_normal())
+    return scale
+
+
+def _running_sum(start: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """``start + steps[0] + steps[1] + ...`` added left to right, one step at a time (as a
+    loop of ``x = x + dx`` would: ``add.accumulate`` is sequential, ``sum`` is pairwise)."""
+    return np.add.accumulate(np.concatenate((start[None], steps)), axis=0)[-1]
 
 
 def advance_all(params: FirmwareParams, s: FirmwareArrays, t: Any, rngs=None, changes=None) -> FirmwareArrays:
@@ -546,11 +552,16 @@ def advance_all(params: FirmwareParams, s: FirmwareArrays, t: Any, rngs=None, ch
 def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarray, rngs, changes) -> FirmwareArrays:
     """The loop of :func:`advance_all` (``target_t`` checked, one per row). Every test of a
     mask is ``count_nonzero``: on the few rows of a small group, numpy's per-call overhead is
-    the whole cost of a step."""
+    the whole cost of a step.
+
+    Two passes: the velocities, headings and step lengths do not depend on the position, so
+    the loop over segment steps computes only those (and the odometry's draws); the
+    displacement of every row over every step is then one vectorised call over (steps, rows),
+    summed step after step in order, so each row's arithmetic is the one-step-at-a-time one."""
     n = s.n
     noisy = params._noisy
     t0 = s.t
-    x, y, th, ox, oy, oth = s.x, s.y, s.theta, s.ox, s.oy, s.otheta
+    th, oth = s.theta, s.otheta
     vw = np.vstack((s.v, s.w))
     target = np.vstack((s.target_v, s.target_w))
     acc = np.array([[params.accel_v], [params.accel_w]])
@@ -560,30 +571,33 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
     deadline = np.where(stopped | s.estopped, _INF, last_cmd_t + params.watchdog_s)
     if changes is not None:
         c_t, c_seq, c_v, c_w = changes
-        c_t = np.maximum(c_t, t0[:, None])
+        # one padding column (never landing), so a row's next command is column nxt <= width
+        pad = np.full((n, 1), _INF)
+        c_t = np.concatenate((np.maximum(c_t, t0[:, None]), pad), axis=1)
+        c_seq = np.concatenate((c_seq, np.zeros((n, 1), np.int64)), axis=1)
+        c_target = np.stack((np.concatenate((c_v, pad), axis=1), np.concatenate((c_w, pad), axis=1)))
+        c_target = np.minimum(np.maximum(c_target, -limit[..., None]), limit[..., None])  # clamped
         nxt = np.zeros(n, np.int64)  # index of each row's next command
         rows = np.arange(n)
-        width = c_t.shape[1]
-        landing = c_t[:, 0] if width else np.full(n, _INF)
+        landing = c_t[:, 0]
     else:
         landing = None
+    # per step: heading at its start, v, dv/dt, w, dw/dt, length; noisy: the odometry's frame
+    steps: list[tuple[np.ndarray, ...]] = []
+    odometry: list[tuple[np.ndarray, ...]] = []
     while True:
         while landing is not None:
             lands = landing <= t0  # (t0 never passes target_t)
             if not np.count_nonzero(lands):
                 break
             # a command lands (as command_all): targets clamped, seq, the watchdog revived
-            j = np.minimum(nxt, width - 1)
-            new_target = np.empty((2, n))
-            new_target[0] = c_v[rows, j]
-            new_target[1] = c_w[rows, j]
-            target = np.where(lands, np.minimum(np.maximum(new_target, -limit), limit), target)
-            cmd_seq = np.where(lands, c_seq[rows, j], cmd_seq)
+            target = np.where(lands, c_target[:, rows, nxt], target)
+            cmd_seq = np.where(lands, c_seq[rows, nxt], cmd_seq)
             last_cmd_t = np.where(lands, t0, last_cmd_t)
             stopped = stopped & ~lands
             deadline = np.where(lands, t0 + params.watchdog_s, deadline)
             nxt = nxt + lands
-            landing = np.where(nxt < width, c_t[rows, np.minimum(nxt, width - 1)], _INF)
+            landing = c_t[rows, nxt]
         expired = deadline <= t0
         if np.count_nonzero(expired):
             target = np.where(expired, 0.0, target)
@@ -601,22 +615,29 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
         t_end = np.where(moving, t_end, t0)
         dt = t_end - t0
         v, w, av, aw = vw[0], vw[1], a[0], a[1]
-        dx, dy = _segments(th, v, av, w, aw, dt)
+        steps.append((th, v, av, w, aw, dt))
         dth = (w + 0.5 * aw * dt) * dt
         th_new = th + dth
-        x, y = x + dx, y + dy
         if noisy:
             # the same body-frame motion, expressed in the odometry's frame, then perturbed
-            rot = oth - (th_new - dth)
-            turn = oth != th_new - dth
-            c, sn = np.cos(rot), np.sin(rot)
-            dx, dy = np.where(turn, c * dx - sn * dy, dx), np.where(turn, sn * dx + c * dy, dy)
+            body = th_new - dth
+            rot = oth - body
+            turn = oth != body
             dth = dth.copy()
-            _noise(params, rngs, np.flatnonzero(moving), dx, dy, dth, np.abs((v + 0.5 * av * dt) * dt))
+            scale = _noise(params, rngs, np.flatnonzero(moving), dth, np.abs((v + 0.5 * av * dt) * dt))
+            odometry.append((turn, np.cos(rot), np.sin(rot), scale))
         th = th_new
-        ox, oy, oth = ox + dx, oy + dy, oth + dth
+        oth = oth + dth
         vw = np.where(t_end >= ramp_end, end, vw + a * dt)
         t0 = t_end
+    x, y, ox, oy = s.x, s.y, s.ox, s.oy
+    if steps:
+        dx, dy = _segments(*(np.stack(column) for column in zip(*steps)))
+        x, y = _running_sum(x, dx), _running_sum(y, dy)
+        if noisy:
+            turn, c, sn, scale = (np.stack(column) for column in zip(*odometry))
+            dx, dy = np.where(turn, c * dx - sn * dy, dx) * scale, np.where(turn, sn * dx + c * dy, dy) * scale
+        ox, oy = _running_sum(ox, dx), _running_sum(oy, dy)
     return FirmwareArrays(target_t.copy(), x, y, th, ox, oy, oth, vw[0].copy(), vw[1].copy(), target[0].copy(),
                           target[1].copy(), last_cmd_t, cmd_seq, wd, stopped, s.estopped)
 

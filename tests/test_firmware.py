@@ -363,3 +363,17 @@ def test_report_and_truth_wrap_theta():
     assert set(tr) == {"x", "y", "theta"}
     assert wrap_angle(math.pi) == math.pi and wrap_angle(-math.pi) == math.pi
     assert_allclose(wrap_angle(3 * math.pi / 2), -math.pi / 2, rtol=0, atol=1e-15)
+
+
+def test_the_steps_of_a_row_are_summed_in_time_order():
+    # the displacement of every step is computed at once, then added step after step: the sum
+    # must be the loop's x = x + dx, not a pairwise sum (which rounds differently)
+    rng = np.random.default_rng(3)
+    start = rng.uniform(-1, 1, 5)
+    steps = rng.uniform(-1, 1, (40, 5)) * 10.0 ** rng.integers(-12, 3, (40, 5))
+    looped = start.copy()
+    for d in steps:
+        looped = looped + d
+    summed = fw._running_sum(start, steps)
+    assert summed.tobytes() == looped.tobytes()
+    assert (start + steps.sum(axis=0)).tobytes() != looped.tobytes()  # the data tell the two apart

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -266,3 +267,21 @@ def test_units_survive_round_trip_exactly():
     s = State(0, 1e9 + 0.123456789, 1e-300, -0.0, math.pi, 0.75, -5.2, 0, False)
     out = wire.decode_state(wire.encode_state(s))
     assert_allclose([out.stamp, out.x, out.theta], [s.stamp, s.x, s.theta], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("ctl", [None, "x", "a" * 32, "é" * 10, "b" * 64])
+def test_a_ticks_commands_encode_as_one_array_to_the_same_bytes(ctl):
+    rng = np.random.default_rng(7)
+    for seq in (0, 5, 127, 128, 255, 256, 65535, 65536, 2**32, 2**40):
+        v, w = rng.normal(size=6), rng.normal(size=6)
+        v[0], w[1] = -0.0, 0.0
+        got = wire.encode_commands(np.full(6, seq), 1234.5678, v, w, ctl)
+        assert got == [wire.encode_command(wire.Command(seq, 1234.5678, float(a), float(b), ctl))
+                       for a, b in zip(v, w)], seq
+    # robots on different seqs (a restarted one) take the per-command path, same bytes
+    seqs = np.array([3, 3, 1, 3, 300, 3])
+    got = wire.encode_commands(seqs, 2.5, v, w, ctl)
+    assert got == [wire.encode_command(wire.Command(int(q), 2.5, float(a), float(b), ctl))
+                   for q, a, b in zip(seqs, v, w)]
+    assert [wire.decode_command(p) for p in got][4] == wire.Command(300, 2.5, float(v[4]), float(w[4]), ctl)
+    assert wire.encode_commands(np.zeros(0, np.int64), 1.0, [], [], ctl) == []

@@ -35,6 +35,7 @@ from collections.abc import Iterable
 from typing import Any, NamedTuple
 
 import msgpack
+import numpy as np
 
 from fleet.errors import WireError
 
@@ -44,7 +45,7 @@ __all__ = [
     "cmd_key", "state_key", "alive_key", "estop_key", "link_key", "truth_key", "robot_key",
     "controller_key", "claim_key", "ctl_of_key",
     "Command", "State", "Truth",
-    "encode_command", "decode_command", "encode_state", "decode_state",
+    "encode_command", "encode_commands", "decode_command", "encode_state", "decode_state",
     "encode_truth", "decode_truth", "encode_link_batch", "decode_link_batch",
     "truth_rows", "link_events",
 ]
@@ -291,6 +292,38 @@ def encode_command(cmd: Command) -> bytes:
     if cmd.ctl is not None:
         obj["ctl"] = cmd.ctl
     return _packb(obj)
+
+
+_CMD_KEYS = (b"\xa5stamp", b"\xa1v\xcb", b"\xa1w\xcb", b"\xa3ctl")
+
+
+def encode_commands(seqs: Any, stamp: float, v: Any, w: Any, ctl: str | None = None) -> list[bytes]:
+    """:func:`encode_command` of ``Command(seqs[k], stamp, v[k], w[k], ctl)`` for every k, the
+    same bytes: a tick's commands share their stamp, controller and (but for a restarted
+    robot) seq, so they are laid out as rows of one byte array, v and w written as big-endian
+    doubles in one conversion each, instead of one msgpack call per robot."""
+    seqs = np.asarray(seqs, np.int64)
+    n = seqs.size
+    if n == 0:
+        return []
+    first = int(seqs[0])
+    if np.count_nonzero(seqs != first):  # robots on different seqs: one by one
+        return [encode_command(Command(q, stamp, vk, wk, ctl)) for q, vk, wk in
+                zip(seqs.tolist(), np.asarray(v, float).tolist(), np.asarray(w, float).tolist())]
+    head = (b"\x84" if ctl is None else b"\x85") + b"\xa3seq" + _packb(first) + _CMD_KEYS[0] + _packb(float(stamp))
+    head += _CMD_KEYS[1]
+    tail = b"" if ctl is None else _CMD_KEYS[3] + _packb(ctl)
+    h, m = len(head), len(_CMD_KEYS[2])
+    width = h + 8 + m + 8 + len(tail)
+    rows = np.empty((n, width), np.uint8)
+    rows[:, :h] = np.frombuffer(head, np.uint8)
+    rows[:, h:h + 8] = np.asarray(v, ">f8").reshape(n, 1).view(np.uint8)
+    rows[:, h + 8:h + 8 + m] = np.frombuffer(_CMD_KEYS[2], np.uint8)
+    rows[:, h + 8 + m:h + 16 + m] = np.asarray(w, ">f8").reshape(n, 1).view(np.uint8)
+    if tail:
+        rows[:, h + 16 + m:] = np.frombuffer(tail, np.uint8)
+    buf = rows.tobytes()
+    return [buf[i:i + width] for i in range(0, n * width, width)]
 
 
 def command_fields(payload: bytes) -> tuple[int, float, float, float]:

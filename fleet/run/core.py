@@ -220,15 +220,13 @@ class ControllerCore:
 
     def _encode(self, t: float, v: np.ndarray, w: np.ndarray) -> list[tuple[int, bytes, wire.Command]]:
         self._seq += 1
+        v, w = np.asarray(v, float), np.asarray(w, float)
         if self.history is not None:  # kept for the latency compensation (a ring: old ones drop out)
-            self.history.record(self._seq, t, np.asarray(v, float), np.asarray(w, float))
-        seqs, vs, ws = self._seq.tolist(), np.asarray(v, float).tolist(), np.asarray(w, float).tolist()
-        encode, command, ctl = wire.encode_command, wire.Command, self.ctl
-        out = []
-        for rid, seq, vk, wk in zip(self.robot_ids, seqs, vs, ws):
-            cmd = command(seq, t, vk, wk, ctl)
-            out.append((rid, encode(cmd), cmd))
-        return out
+            self.history.record(self._seq, t, v, w)
+        payloads = wire.encode_commands(self._seq, t, v, w, self.ctl)  # one array, not n msgpack calls
+        command, ctl = wire.Command, self.ctl
+        return [(rid, payload, command(seq, t, vk, wk, ctl)) for rid, payload, seq, vk, wk in
+                zip(self.robot_ids, payloads, self._seq.tolist(), v.tolist(), w.tolist())]
 
     def rejoin(self, robot_id: int) -> None:
         """A restarted agent numbers its reports from 0 again: take its next report whatever its seq."""

@@ -494,9 +494,11 @@ class DelayEstimators:
     #: 31-sample window then spans about 6 s), 1,000 robots one every 2 s.
     MAX_PAIRS_PER_S = 500.0
 
-    #: :meth:`due` fits the queued pairs once this many are waiting (a search costs about the
-    #: same for 1 pair as for 16: its price is numpy's per-call overhead) ...
-    BATCH = 16
+    #: :meth:`due` fits the queued pairs once this many are waiting (a search's price is mostly
+    #: numpy's per-call overhead: on the 100-robot fleet's pairs, 315 us a pair in searches of 16,
+    #: 153 in searches of 48, 82 in searches of 192; the lab's 3 robots never queue this many
+    #: within MAX_WAIT ticks) ...
+    BATCH = 128
     #: ... or once the oldest has waited this many calls (ticks)
     MAX_WAIT = 5
 

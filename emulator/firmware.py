@@ -569,6 +569,7 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
     limit = np.array([[params.v_max], [params.w_max]])
     stopped, wd, cmd_seq, last_cmd_t = s.stopped, s.watchdog_stops, s.cmd_seq, s.last_cmd_t
     deadline = np.where(stopped | s.estopped, _INF, last_cmd_t + params.watchdog_s)
+    watchdog = params.watchdog_s < _INF  # without one (the predictor's model) no deadline ever comes
     if changes is not None:
         c_t, c_seq, c_v, c_w = changes
         # one padding column (never landing), so a row's next command is column nxt <= width
@@ -595,11 +596,12 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
             cmd_seq = np.where(lands, c_seq[rows, nxt], cmd_seq)
             last_cmd_t = np.where(lands, t0, last_cmd_t)
             stopped = stopped & ~lands
-            deadline = np.where(lands, t0 + params.watchdog_s, deadline)
+            if watchdog:
+                deadline = np.where(lands, t0 + params.watchdog_s, deadline)
             nxt = nxt + lands
             landing = c_t[rows, nxt]
-        expired = deadline <= t0
-        if np.count_nonzero(expired):
+        expired = deadline <= t0 if watchdog else None
+        if watchdog and np.count_nonzero(expired):
             target = np.where(expired, 0.0, target)
             stopped = stopped | expired
             wd = wd + expired
@@ -609,7 +611,8 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
         if not np.count_nonzero(moving):
             break
         ramp_end = t0 + dur
-        t_end = np.minimum(np.minimum(target_t, deadline), np.minimum(ramp_end[0], ramp_end[1]))
+        t_end = np.minimum(np.minimum(target_t, deadline) if watchdog else target_t,
+                           np.minimum(ramp_end[0], ramp_end[1]))
         if landing is not None:
             t_end = np.minimum(t_end, landing)
         t_end = np.where(moving, t_end, t0)

@@ -99,3 +99,21 @@ def test_agent_ids_errors_exit_2(tmp_path):
         proc = subprocess.run([sys.executable, "-m", "robot_agent.cli", "--config", str(config), *args],
                               capture_output=True, text=True, timeout=30, env=env)
         assert proc.returncode == 2 and match in proc.stderr, (args, proc.stderr)
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("module", ["fleet.cli.controller", "robot_agent.cli", "emulator.firmware"])
+def test_a_process_of_the_project_runs_one_blas_thread(module):
+    # OpenBLAS starts a worker thread per core when numpy loads; in a 10 Hz loop of small
+    # matrices the worker only spins beside the tick. The project's modules ask for one thread
+    # before numpy loads (the user's own setting wins).
+    code = f"import {module}, numpy, os; print(os.environ['OPENBLAS_NUM_THREADS'], len(os.listdir('/proc/self/task')))"
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True, cwd=REPO)
+    assert out.stdout.split() == ["1", "1"]
+    bare = subprocess.run([sys.executable, "-c", "import numpy, os; print(len(os.listdir('/proc/self/task')))"],
+                          env=env, capture_output=True, text=True, check=True, cwd=REPO)
+    assert int(bare.stdout) > 1 or os.cpu_count() == 1  # numpy alone starts the worker
+    mine = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "2"},
+                          capture_output=True, text=True, check=True, cwd=REPO)
+    assert mine.stdout.split()[0] == "2"

@@ -423,9 +423,10 @@ class FleetView:
             return
         robot.account.on_command(cmd.seq, cmd.stamp)
 
-    def received(self, key: str, t: float, payload: bytes) -> None:
+    def received(self, key: str, t: float, payload: bytes | None, message: Any = None) -> None:
         """A state, link batch or truth sample on ``key``, received at ``t`` [s] (as logged:
-        :func:`as_logged`)."""
+        :func:`as_logged`): its ``payload``, or ``message``, the payload the control loop
+        already decoded (a sink's sample; the same values, not decoded twice)."""
         where = self._topics.get(key)
         if where is None:
             return
@@ -433,16 +434,17 @@ class FleetView:
         robot = self.robots[rid]
         try:
             if leaf == wire.STATE:
-                s = wire.decode_state(payload)
+                s = message if message is not None else wire.decode_state(payload)
                 robot.uplink_delay = t - s.stamp
                 if s.seq > robot.state_seq or s.seq == 0:  # the controller's rule (a restarted agent starts at 0)
                     robot.state_seq = s.seq
                     robot.pose = (s.x, s.y, s.theta)
             elif leaf == wire.TRUTH:
-                tr = wire.decode_truth(payload)
+                tr = message if message is not None else wire.decode_truth(payload)
                 robot.truth = (tr.x, tr.y, tr.theta)
             else:
-                robot.account.on_events(wire.decode_link_batch(payload)["events"])
+                batch = message if message is not None else wire.decode_link_batch(payload)
+                robot.account.on_events(batch["events"])
         except WireError:
             self.undecodable += 1
 

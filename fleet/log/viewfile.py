@@ -112,7 +112,8 @@ class ViewFileSink:
             self.view.command(robot_id, payload)
 
     def received(self, item: Received) -> None:
-        self.view.received(item.key, as_logged(item.t), item.payload)
+        message = item.message  # decoded by the loop: the bytes are not needed (nor encoded)
+        self.view.received(item.key, as_logged(item.t), item.payload if message is None else None, message)
 
     def estop(self, payload: bytes, t: float) -> None:
         pass

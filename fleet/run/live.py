@@ -259,7 +259,8 @@ class LiveView:
     def _handle(self, item: Any) -> None:
         view = self.view
         if isinstance(item, Received):
-            view.received(item.key, as_logged(item.t), item.payload)
+            message = item.message  # decoded by the loop: the bytes are not needed (nor encoded)
+            view.received(item.key, as_logged(item.t), item.payload if message is None else None, message)
         elif isinstance(item, tuple):
             if len(item) == 2:
                 view.command(*item)

@@ -330,3 +330,54 @@ def test_fleet_stress_runs_both_laws_and_draws_both_frontiers(tmp_path, monkeypa
     labels = " | ".join(legends["frontier.png"])
     assert "fixed_time_ppc:" in labels and f"{COMPENSATED}:" in labels
     assert (out / "frontier.png").stat().st_size > 0
+
+
+def test_a_tick_prepared_ahead_predicts_what_it_would_at_the_tick(lab):
+    """A real-time loop has the prediction made a few ms before the tick, then replays only
+    the robots whose state came after: the tick's prediction is the one made at the tick."""
+    config = _with(lab, controller=ON)
+    rng = np.random.default_rng(5)
+    ids = config.robot_ids
+    poses = np.asarray(config.control.initial_poses, float)
+
+    def state(seq, k, stamp, cmd_seq):
+        x, y, th = poses[k] + rng.normal(0.0, 0.01, 3)
+        return wire.State(seq, stamp, x, y, th, 0.1 + 0.01 * k, 0.05, cmd_seq, False, None)
+
+    def drive(prepare: bool):
+        core = ControllerCore(config.control)
+        core.start(0.0)
+        out = []
+        for tick in range(1, 8):
+            t = 0.1 * tick
+            for k, rid in enumerate(ids):  # the reports of the period, 60-90 ms old
+                core.on_state(t - 0.05, rid, b"", states[(tick, k, 0)])
+            if prepare:
+                core.prepare(t)
+            late = tick % len(ids)  # one robot's next report comes between the prepare and the tick
+            core.on_state(t - 0.002, ids[late], b"", states[(tick, late, 1)])
+            info = core.predict(t)
+            core.encode(t, core.controller.compute(info.t_law, info.predicted))
+            out.append(info)
+        return out
+
+    states = {}
+    for tick in range(1, 8):
+        for k in range(len(ids)):
+            states[(tick, k, 0)] = state(2 * tick, k, 0.1 * tick - 0.09, tick - 2)
+            states[(tick, k, 1)] = state(2 * tick + 1, k, 0.1 * tick - 0.06, tick - 1)
+    plain, ahead = drive(False), drive(True)
+    for a, b in zip(plain, ahead):
+        assert a.predicted.tobytes() == b.predicted.tobytes()
+        assert a.horizon_s.tobytes() == b.horizon_s.tobytes()
+        assert (a.presumed_lost == b.presumed_lost).all() and a.t_law == b.t_law
+    moved = np.array([a.horizon_s for a in plain])
+    assert (moved > 0).all()  # every robot was propagated, so the comparison saw real replays
+    # and a prediction made ahead is the one used when nothing came after it
+    core = ControllerCore(config.control)
+    core.start(0.0)
+    for k, rid in enumerate(ids):
+        core.on_state(0.05, rid, b"", states[(1, k, 0)])
+    core.prepare(0.1)
+    first = core._ahead
+    assert first is not None and core.predict(0.1) is not None and core._ahead[1] is first[1]

@@ -18,7 +18,16 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from conftest import REPO, agent_children, endpoint, free_port, unique_fleet_id, wait_until, write_config
+from conftest import (
+    REPO,
+    agent_children,
+    endpoint,
+    free_port,
+    lab_raw,
+    unique_fleet_id,
+    wait_until,
+    write_config,
+)
 from mcap.reader import make_reader
 
 from fleet.cli.controller import main
@@ -207,6 +216,30 @@ def test_lab_run_perfect_link(tmp_path, controller):
     assert json.loads(log.attachments[SUMMARY_ATTACHMENT][1]) == summary
     assert json.loads(json.dumps(summary_from_log(ctl.log))) == summary  # fleet-log can redo it
     assert all(gone(pid) for pid in event(log, "agents_spawned")["pids"].values())
+
+
+@pytest.mark.process
+def test_compensated_lab_run_in_real_time(tmp_path, controller):
+    """4 s lab run with the latency compensation over a 50 ms link each way: the real-time loop
+    predicts every robot ahead of each tick and replays at the tick only those whose state came
+    after; every tick runs, no bound breaks, every robot is propagated from its report and its
+    downlink estimate is the link's delay (plus the loopback's)."""
+    link = {"delay_ms": 50, "jitter_ms": 0, "loss": 0.0}
+    config_path = write_config(tmp_path, network={"downlink": dict(link), "uplink": dict(link), "seed": 1},
+                               fleet_id=unique_fleet_id(), duration_s=4.0,
+                               controller={**lab_raw()["controller"], "latency_compensation": {"enabled": True}})
+    ctl = controller(config_path, "--quiet")
+    assert ctl.wait(40) == 0, ctl.stderr()
+    log = read_messages(ctl.log)
+    diags = [m.decode() for m in log.topic(DIAGNOSTICS_TOPIC)]
+    assert [d["tick"] for d in diags] == list(range(40))
+    assert all(not any(d["edge_breach"]) and not any(d["angle_breach"]) for d in diags)
+    late = [d for d in diags if d["t_run"] >= 2.0]
+    assert all(all(h > 0.05 for h in d["horizon_s"]) for d in late)  # report age + 50 ms ahead
+    assert all(0.045 < est < 0.06 for est in late[-1]["downlink_est_s"]), late[-1]["downlink_est_s"]
+    summary = ctl.summary()
+    assert summary["missed_ticks"] == 0 and summary["delivery_ratio"] == 1.0
+    assert not any(summary["violations"].values())
 
 
 @pytest.mark.process

@@ -76,6 +76,10 @@ class Clock(Protocol):
 
     ``guard_s`` : how early a loop stops waiting for samples before a deadline and sleeps to it
     instead (the wake-up slack of the clock; 0 for a clock that wakes exactly).
+    ``prepare_s`` (optional, default 0) : how early before a tick the loop has its core prepare
+    the tick's work from the samples in so far (the latency compensation's prediction), so the
+    tick itself redoes only what the samples after it change; 0: at the tick (a virtual clock,
+    where a tick costs no time on its own clock).
     """
 
     guard_s: float
@@ -105,6 +109,10 @@ class WallClock:
     #: Samples arriving this close to a deadline wait until after it: the loop sleeps to the
     #: deadline instead, so an OS wake-up of a millisecond or so never makes a tick late.
     guard_s = 0.0015
+    #: The latency compensation predicts every robot this long before a tick (at least; the loop
+    #: starts it twice its last duration early), then at the tick only the robots whose state
+    #: came after: a 100-robot prediction takes about 2 ms, most of a compensated tick.
+    prepare_s = 0.004
 
     def now(self) -> float:
         return time.time()

@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from emulator.angles import wrap_angle
+from emulator.firmware import FirmwareArrays
 from fleet.control.compensation import (
     CommandHistory,
     CompensationInfo,
@@ -93,6 +94,11 @@ class ControllerCore:
             self._reports = np.zeros((self.n, 6))
             self._stopped = np.zeros(self.n, bool)
             self._has_state = np.zeros(self.n, bool)
+        #: the prediction for one tick time, made ahead (:meth:`prepare`): (t, end, lost, moved),
+        #: and the rows still valid in it (a robot's new state makes its row stale; a command
+        #: sent, all rows)
+        self._ahead: tuple | None = None
+        self._fresh = np.zeros(self.n, bool)
 
     # -- inputs
     def on_state(self, t: float, robot_id: int, payload: bytes, state: wire.State | None = None) -> bool:
@@ -129,6 +135,7 @@ class ControllerCore:
             self._stopped[k] = state.stopped
             self._has_state[k] = True
             self.estimators.on_state(k, t, state, self.history)
+            self._fresh[k] = False  # its report and its uplink estimate changed
         return True
 
     def poses(self) -> np.ndarray:
@@ -146,15 +153,16 @@ class ControllerCore:
         out = self.control(t)
         return out, self.encode(t, out)
 
-    def control(self, t: float, weights=None) -> ControlOutput:
+    def control(self, t: float, weights=None, scheduled: float | None = None) -> ControlOutput:
         """The control output at time t from the newest poses (the first half of :meth:`tick`);
         ``weights``: each edge's pull on its robots (:class:`fleet.control.laws.EdgeWeights`), None:
         fully (a robot lost or not following pulls no neighbour:
-        :meth:`fleet.run.protocol.FleetMonitor.edge_weights`)."""
+        :meth:`fleet.run.protocol.FleetMonitor.edge_weights`). ``scheduled``: the tick's scheduled
+        time, which the compensation predicts for (as :meth:`prepare` did; default t)."""
         if self.controller is None:
             self.start(t)
         if self.compensation.enabled:
-            info = self.predict(t)
+            info = self.predict(t, t if scheduled is None else scheduled)
             out = replace(self.controller.compute(info.t_law, info.predicted, weights), compensation=info)
             poses = info.predicted
         else:
@@ -164,24 +172,31 @@ class ControllerCore:
             out = self._guard(out, poses)
         return out
 
-    def predict(self, t: float) -> CompensationInfo:
-        """Poses predicted for the time a command sent at controller time t lands (see
-        :mod:`fleet.control.compensation`), every robot in one firmware replay; a robot without
-        a state keeps its configured pose."""
+    @property
+    def prepares(self) -> bool:
+        """Whether :meth:`prepare` does anything (the latency compensation is on)."""
+        return self.estimators is not None
+
+    def prepare(self, t: float) -> None:
+        """Predict every robot for the tick at time t now, ahead of it, from the states in so
+        far (a real-time loop calls this a few ms before the tick): the tick then replays only
+        the robots whose state came since. Rows are independent (the firmware replay computes
+        each row as a robot of its own), so the tick's prediction is the same as one made at
+        the tick. Nothing to do without compensation."""
+        if self.estimators is not None:
+            self._predicted(t)
+
+    def predict(self, t: float, scheduled: float | None = None) -> CompensationInfo:
+        """Poses predicted for the time a command sent at the tick lands (see
+        :mod:`fleet.control.compensation`): ``scheduled`` (default t) + the downlink delay; every
+        robot in one firmware replay, or the rows not :meth:`prepare`-d; a robot without a state
+        keeps its configured pose. The law is evaluated at controller time t + rtt / 2."""
+        scheduled = t if scheduled is None else scheduled
         reported = self.poses()
-        est, history = self.estimators, self.history
+        est = self.estimators
         down, up = est.downlink_s(), est.uplink_s()
-        has = self._has_state
-        reflected = self._reflected
-        slot = np.maximum(reflected, 0) % history.keep
-        cols = np.arange(self.n)
-        exec_known = (reflected >= 0) & (history.seq[slot, cols] == reflected)
-        start = firmware_arrays_of(self._reports, reflected, self._stopped, history.v[slot, cols],
-                                   history.w[slot, cols], exec_known, self._model)
+        end, lost, moved = self._predicted(scheduled)
         stamps = self._reports[:, 0]
-        h = np.where(has, np.minimum(t + down, stamps + self.compensation.max_horizon_s), stamps)
-        end, lost, moved = predict_all(self._model, start, history.pending(reflected), down, h, est.lost_tol_s())
-        moved &= has
         predicted = reported.copy()
         predicted[moved] = np.stack((end.x, end.y, wrap_angle(end.theta)), axis=1)[moved]
         horizon = np.where(moved, end.t - stamps, 0.0)
@@ -189,12 +204,50 @@ class ControllerCore:
         t_law = t - self.t0 + 0.5 * float(np.mean(down + up))
         return CompensationInfo(reported, predicted, horizon, down, up, lost.astype(int), t_law)
 
+    def _predicted(self, t: float) -> tuple[FirmwareArrays, np.ndarray, np.ndarray]:
+        """(end, lost, moved) of every robot for a tick at time t: the rows made ahead for the
+        same t and still fresh kept, the others replayed."""
+        ahead = self._ahead
+        if ahead is not None and ahead[0] == t:
+            _, end, lost, moved = ahead
+            rows = np.flatnonzero(~self._fresh)
+            if rows.size:
+                part, part_lost, part_moved = self._replay(t, rows)
+                end = end.put(rows, part)
+                lost, moved = lost.copy(), moved.copy()
+                lost[rows], moved[rows] = part_lost, part_moved
+        else:
+            end, lost, moved = self._replay(t, None)
+        self._ahead = (t, end, lost, moved)
+        self._fresh[:] = True
+        return end, lost, moved
+
+    def _replay(self, t: float, rows: np.ndarray | None) -> tuple[FirmwareArrays, np.ndarray, np.ndarray]:
+        """The firmware replay of ``rows`` (None: every robot) to time t + downlink delay."""
+        est, history = self.estimators, self.history
+        down, lost_tol = est.downlink_s(), est.lost_tol_s()
+        reflected, reports, stopped, has = self._reflected, self._reports, self._stopped, self._has_state
+        pending = history.pending(reflected)
+        cols = np.arange(self.n)
+        if rows is not None:
+            reflected, reports, stopped, has = reflected[rows], reports[rows], stopped[rows], has[rows]
+            pending = tuple(a[rows] for a in pending)
+            down, lost_tol, cols = down[rows], lost_tol[rows], cols[rows]
+        slot = np.maximum(reflected, 0) % history.keep
+        exec_known = (reflected >= 0) & (history.seq[slot, cols] == reflected)
+        start = firmware_arrays_of(reports, reflected, stopped, history.v[slot, cols], history.w[slot, cols],
+                                   exec_known, self._model)
+        stamps = reports[:, 0]
+        h = np.where(has, np.minimum(t + down, stamps + self.compensation.max_horizon_s), stamps)
+        end, lost, moved = predict_all(self._model, start, pending, down, h, lost_tol)
+        return end, lost, moved & has
+
     def after_tick(self) -> None:
         """Work that can wait until the tick's commands are out: the delay estimators fit the
         report pairs received so far, in batches (:meth:`DelayEstimators.due`; their samples
         enter the next ticks' estimates)."""
-        if self.estimators is not None:
-            self.estimators.due()
+        if self.estimators is not None and self.estimators.due():
+            self._ahead = None  # new delay samples: every robot's estimate may have moved
 
     def _guard(self, out: ControlOutput, poses: np.ndarray) -> ControlOutput:
         ctl = self.controller
@@ -220,6 +273,7 @@ class ControllerCore:
 
     def _encode(self, t: float, v: np.ndarray, w: np.ndarray) -> list[tuple[int, bytes, wire.Command]]:
         self._seq += 1
+        self._ahead = None  # every robot has a command more pending
         v, w = np.asarray(v, float), np.asarray(w, float)
         if self.history is not None:  # kept for the latency compensation (a ring: old ones drop out)
             self.history.record(self._seq, t, v, w)

@@ -359,6 +359,9 @@ class ControlLoop:
                         max_state_age_s=settings.max_state_age_s, ctl=self.core.ctl)
         samples = self.transport.samples
         guard = clock.guard_s
+        # how early the core prepares a tick (0: never; only a core with work to prepare)
+        ahead = getattr(clock, "prepare_s", 0.0) if self.core.prepares else 0.0
+        prepared = None  # the tick time prepared for
         while not sched.done:
             if self.stop or self.fault is not None or self.end_reason is not None or self.check_faults():
                 break
@@ -372,10 +375,20 @@ class ControlLoop:
             if now >= self._follow_check_t:
                 self._check_following(now)
                 continue
+            lead = guard + ahead if prepared != nxt else guard
+            if ahead and prepared != nxt and nxt - now <= lead:
+                c0 = time.perf_counter()
+                self.core.prepare(nxt)  # from the states in so far; the tick replays those that come after
+                # start early enough for the prediction to be done at the guard (twice its last time)
+                ahead = max(clock.prepare_s, 2.0 * (time.perf_counter() - c0))
+                prepared = nxt
+                continue
             if nxt - now <= guard:
+                if ahead and prepared == nxt:  # the samples are in: replay the robots they changed now,
+                    self.core.prepare(nxt)  # while the loop would sleep, not at the tick
                 clock.sleep_until(nxt)
                 continue
-            self.handle_all(clock.wait(samples, min(nxt - now - guard, MAX_WAIT_S,
+            self.handle_all(clock.wait(samples, min(nxt - now - lead, MAX_WAIT_S,
                                                     max(self._follow_check_t - now, 0.0))))
         now = clock.now()
         self.t_end = sched.end_time if sched.done and now < sched.end_time + sched.period else now
@@ -385,7 +398,8 @@ class ControlLoop:
     def _tick(self, now: float, k: int, lateness: float) -> None:
         clock, core, transport, sink = self.clock, self.core, self.transport, self.sink
         c0 = time.perf_counter()
-        out = core.control(now, self.monitor.edge_weights(now, self._edge_margin))  # the law at the tick time ...
+        out = core.control(now, self.monitor.edge_weights(now, self._edge_margin),  # the law at the tick time ...
+                           scheduled=self.schedule.time_of(k))
         t_run = now - self.t0
         bounds = self._breach_flags(t_run, out)
         # on_breach, before anything is sent: a robot held at this tick (every robot under stop)

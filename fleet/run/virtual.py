@@ -151,6 +151,7 @@ class VirtualClock:
     anything with ``run_until(deadline, samples)`` and a ``clock`` attribute)."""
 
     guard_s = 0.0
+    prepare_s = 0.0  # a tick costs no virtual time: nothing to prepare ahead
 
     def __init__(self, world: SimFleet, t: float = 0.0) -> None:
         self.t = float(t)

@@ -50,18 +50,18 @@ def _mark(flags: bytearray, seq: int, bit: int) -> bool:
 
 
 def _count(flags: bytearray, bit: int) -> int:
+    # a view of the bytearray, not a copy (a live view counts every robot's at every tick); it
+    # is gone when this returns, so the bytearray can grow again
     if not flags:
         return 0
-    a = np.frombuffer(bytes(flags), np.uint8)
-    return int(np.count_nonzero(a & bit))
+    return int(np.count_nonzero(np.frombuffer(flags, np.uint8) & bit))
 
 
 def _count_all(flags: bytearray, bits: int) -> int:
     """Entries with every one of ``bits`` set."""
     if not flags:
         return 0
-    a = np.frombuffer(bytes(flags), np.uint8)
-    return int(np.count_nonzero((a & bits) == bits))
+    return int(np.count_nonzero((np.frombuffer(flags, np.uint8) & bits) == bits))
 
 
 class Quantiles:
@@ -273,7 +273,7 @@ class LinkAccount:
         recent = seqs[(seqs >= 0) & (stamps > self.settle_after)]
         if recent.size == 0:
             return 0
-        flags = np.frombuffer(bytes(self._cmd), np.uint8)
+        flags = np.frombuffer(self._cmd, np.uint8)  # a view, released on return
         return int(np.count_nonzero(flags[recent] & (_DELAYED | _DROPPED) == 0))
 
     @property

@@ -343,6 +343,24 @@ def _at(values: Any, k: int) -> Any:
     return None
 
 
+def _numbers(values: Any, n: int) -> list[float | None]:
+    """``[_num(_at(values, k)) for k in range(n)]`` in one pass: a diagnostics record's column
+    is a list of finite floats and Nones, taken as it is (``x - x == 0`` is false for inf and
+    NaN), anything else through :func:`_num`."""
+    if not isinstance(values, (list, tuple)):
+        return [None] * n
+    out = [x if type(x) is float and x - x == 0.0 else _num(x) for x in values[:n]]
+    return out + [None] * (n - len(out))
+
+
+def _flags(values: Any, n: int) -> list[bool]:
+    """``[bool(_at(values, k)) for k in range(n)]``."""
+    if not isinstance(values, (list, tuple)):
+        return [False] * n
+    out = [bool(x) for x in values[:n]]
+    return out + [False] * (n - len(out))
+
+
 def _robot_ids(items: Any) -> str:
     """[1, 2, 3, 7] -> '1-3, 7' (robot ids as the command line writes them)."""
     if isinstance(items, (list, tuple)) and items and all(isinstance(i, int) for i in items):
@@ -496,9 +514,9 @@ class FleetView:
         """The ``foxglove.SceneUpdate`` of a tick."""
         poses = self.poses(diag)
         lost = set(diag.get("lost") or ())
-        margins = diag.get("edge_margin") or []
-        errors = diag.get("distance_errors") or []
-        stale_edges = diag.get("stale_edges") or []
+        m = len(self.edge_index)
+        margins, errors = _numbers(diag.get("edge_margin"), m), _numbers(diag.get("distance_errors"), m)
+        stale_edges = _flags(diag.get("stale_edges"), m)
         entities = []
         for k, rid in enumerate(self.robot_ids):
             robot = self.robots[rid]
@@ -517,11 +535,11 @@ class FleetView:
             pa, pb = poses[a], poses[b]
             if pa is None or pb is None:
                 continue
-            stale = bool(_at(stale_edges, k))
-            margin = None if stale else _num(_at(margins, k))
+            stale = stale_edges[k]
+            margin = None if stale else margins[k]
             lines.append(_lines([_point(pa[0], pa[1]), _point(pb[0], pb[1])], margin_color(margin),
                                 0.015 if stale else 0.03))
-            e = _num(_at(errors, k))
+            e = errors[k]
             if e is not None:
                 texts.append(_text(0.5 * (pa[0] + pb[0]), 0.5 * (pa[1] + pb[1]), f"{e:+.3f}", _WHITE, z=0.05))
         entities.append(_entity(stamp, "edges", lines=lines, texts=texts))
@@ -537,29 +555,27 @@ class FleetView:
         return {"deletions": [], "entities": entities}
 
     def _edge_errors(self, diag: Mapping[str, Any]) -> dict[str, Any]:
-        errors, upper, lower = diag.get("distance_errors"), diag.get("alpha_upper"), diag.get("alpha_lower")
-        margins, breach, stale = diag.get("edge_margin"), diag.get("edge_breach"), diag.get("stale_edges")
-        rows = []
-        for k, name in enumerate(self.edge_names):
-            low = _num(_at(lower, k))
-            rows.append({"edge": name, "error": _num(_at(errors, k)), "upper": _num(_at(upper, k)),
-                         "lower": None if low is None else -low, "margin": _num(_at(margins, k)),
-                         "breach": bool(_at(breach, k)), "stale": bool(_at(stale, k))})
+        m = len(self.edge_names)
+        errors, upper = _numbers(diag.get("distance_errors"), m), _numbers(diag.get("alpha_upper"), m)
+        lower, margins = _numbers(diag.get("alpha_lower"), m), _numbers(diag.get("edge_margin"), m)
+        breach, stale = _flags(diag.get("edge_breach"), m), _flags(diag.get("stale_edges"), m)
+        rows = [{"edge": name, "error": e, "upper": up, "lower": None if low is None else -low, "margin": mg,
+                 "breach": b, "stale": st}
+                for name, e, up, low, mg, b, st in zip(self.edge_names, errors, upper, lower, margins, breach, stale)]
         finite = [r["margin"] for r in rows if r["margin"] is not None]
         return {"worst_margin": min(finite) if finite else None, "edges": rows}
 
     def _angle_errors(self, diag: Mapping[str, Any]) -> dict[str, Any]:
-        errors, bound = diag.get("theta_error"), diag.get("theta_bound")
-        margins, breach = diag.get("angle_margin"), diag.get("angle_breach")
-        rows = []
-        for k, rid in enumerate(self.robot_ids):
-            b = _num(_at(bound, k))
-            rows.append({"robot": rid, "error": _num(_at(errors, k)), "upper": b, "lower": None if b is None else -b,
-                         "margin": _num(_at(margins, k)), "breach": bool(_at(breach, k))})
+        n = len(self.robot_ids)
+        errors, bound = _numbers(diag.get("theta_error"), n), _numbers(diag.get("theta_bound"), n)
+        margins, breach = _numbers(diag.get("angle_margin"), n), _flags(diag.get("angle_breach"), n)
+        rows = [{"robot": rid, "error": e, "upper": b, "lower": None if b is None else -b, "margin": mg,
+                 "breach": br}
+                for rid, e, b, mg, br in zip(self.robot_ids, errors, bound, margins, breach)]
         return {"robots": rows}
 
     def _links(self, diag: Mapping[str, Any]) -> dict[str, Any]:
-        ages, lags = diag.get("state_ages"), diag.get("cmd_lag")
+        ages, lags = _numbers(diag.get("state_ages"), len(self.robot_ids)), diag.get("cmd_lag")
         lost = set(diag.get("lost") or ())
         rows = []
         for k, rid in enumerate(self.robot_ids):
@@ -569,7 +585,7 @@ class FleetView:
             reported = acc.states_reported
             lag = _at(lags, k)
             rows.append({
-                "robot": rid, "state_age_s": _num(_at(ages, k)), "following": robot.following,
+                "robot": rid, "state_age_s": ages[k], "following": robot.following,
                 "lost": rid in lost, "cmd_lag": int(lag) if isinstance(lag, (int, float)) else None,
                 "cmd_delay_s": acc.path_delays.last,
                 "uplink_delay_s": robot.uplink_delay,
@@ -581,13 +597,13 @@ class FleetView:
 
     def _following(self, stamp: dict[str, int], diag: Mapping[str, Any]) -> list[dict[str, Any]]:
         """Log lines for robots whose state age crossed ``max_state_age_s`` at this tick."""
-        ages = diag.get("state_ages")
+        ages = _numbers(diag.get("state_ages"), len(self.robot_ids))
         lost = set(diag.get("lost") or ())
         others = diag.get("foreign_ctl")
         others = others if isinstance(others, Mapping) else {}
         out = []
         for k, rid in enumerate(self.robot_ids):
-            age = _num(_at(ages, k))
+            age = ages[k]
             other = others.get(str(rid))
             robot = self.robots[rid]
             following = age is not None and age <= self.max_state_age_s and other is None

@@ -220,11 +220,17 @@ def test_channel_queue_drains_every_subscriber_in_order():
             for (k, leaf), pub in pubs.items():
                 pub.put(f"{leaf}{k}:{n}".encode())
         threading.Thread(target=lambda: q.put(Received("alive", "t/robot/9/alive", 1.0, b""))).start()
-        got = []
+        got, slices = [], []
         deadline = time.monotonic() + 5.0
         while len(got) < 1201 and time.monotonic() < deadline:
-            got.extend(WallClock().wait(q, 0.2))
+            time.sleep(0.05)  # let a backlog build, as a busy loop would
+            chunk = WallClock().wait(q, 0.2)
+            slices.append(len(chunk))
+            got.extend(chunk)
         assert len(got) == 1201 and len(q) == 0
+        # a backlog comes out in slices (the loop looks at its schedule between): a wait's first
+        # sample and one drain of at most `batch`
+        assert max(slices) <= q.batch + 1 and len(slices) >= -(-1201 // (q.batch + 1))
         assert sum(item.tag == "alive" for item in got) == 1
         for (k, leaf) in pubs:
             mine = [item for item in got if item.key == f"t/robot/{k}/{leaf}"]

@@ -224,14 +224,17 @@ class ChannelQueue:
     back instead of losing samples); :meth:`get` drains every channel and, while all are empty,
     sleeps ``poll_s`` between looks. A sample's receive time is the drain's clock reading, at
     most about ``poll_s`` after its arrival while the loop waits. :meth:`drain` hands out at
-    most ``batch`` samples (about 70 ms of a 1,000-robot fleet's traffic): a backlog is worked
-    off in slices, with the loop's tick schedule checked between them.
+    most ``batch`` samples (about 9 ms of a 1,000-robot fleet's traffic, about 6 ms to handle): a
+    backlog is worked off in slices, with the loop's tick schedule checked between them. Slices
+    of 2,048 (about 45 ms to handle) made a 1,000-robot fleet's ticks start up to 99 ms late
+    (lateness p50 12 ms) and its states fresh within two periods on 96 % of ticks; slices of 256:
+    lateness p50 0.1-0.3 ms, p99 21-24 ms, fresh on 99.7 %.
 
     :meth:`put` takes samples from other threads (the liveliness callback) as
     :class:`SampleQueue` does.
     """
 
-    def __init__(self, clock: Any, capacity: int = 1 << 16, poll_s: float = 0.0005, batch: int = 2048) -> None:
+    def __init__(self, clock: Any, capacity: int = 1 << 16, poll_s: float = 0.0005, batch: int = 256) -> None:
         import collections
 
         self._clock = clock

@@ -600,12 +600,13 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
                 deadline = np.where(lands, t0 + params.watchdog_s, deadline)
             nxt = nxt + lands
             landing = c_t[rows, nxt]
-        expired = deadline <= t0 if watchdog else None
-        if watchdog and np.count_nonzero(expired):
-            target = np.where(expired, 0.0, target)
-            stopped = stopped | expired
-            wd = wd + expired
-            deadline = np.where(expired, _INF, deadline)
+        if watchdog:
+            expired = deadline <= t0
+            if np.count_nonzero(expired):
+                target = np.where(expired, 0.0, target)
+                stopped = stopped | expired
+                wd = wd + expired
+                deadline = np.where(expired, _INF, deadline)
         vw, a, dur, end = _settle(vw, target, t0, acc, dec)
         moving = t0 < target_t
         if not np.count_nonzero(moving):

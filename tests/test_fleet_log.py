@@ -243,6 +243,21 @@ def test_log_without_config_cannot_be_summarised(tmp_path, capsys):
     assert code == 0 and json.loads(out)["robots"]["1"]["commands"]["sent"] == 1
 
 
+def test_json_records_orjson_refuses_are_still_read(tmp_path):
+    """The JSON channels are parsed with orjson; what it refuses and the standard library reads
+    (a NaN token, an integer past 64 bits: another tool's writer) is read all the same."""
+    path = tmp_path / "json.mcap"
+    with McapRecorder(path) as rec:
+        rec.channel(layout.EVENTS_TOPIC, "fleet.Event", {"type": "object"}, layout.ENCODING_JSON)
+        for line in (b'{"t": 1.0, "event": "a"}', b'{"t": NaN, "event": "b"}', b'{"t": 3.0, "event": "c", "n": %d}'
+                     % 2**70, b'{"t": 4.0, "event": "d", "n": '):
+            rec.write(layout.EVENTS_TOPIC, line, 1.0, 1.0)
+    log = read_log(path)
+    names = [e["event"] for _, e in log.events]
+    assert names == ["a", "b", "c"] and log.undecodable == 1  # the cut record is counted, not read
+    assert math.isnan(log.events[1][1]["t"]) and log.events[2][1]["n"] == 2**70
+
+
 # ---------------------------------------------------------------------- synthetic logs
 
 

@@ -188,7 +188,7 @@ class RunDigest:
     def on_diagnostics(self, record: Mapping[str, Any]) -> None:
         """One ``/controller/diagnostics`` record as logged."""
         saturated = record.get("saturated") or []
-        ages = [np.nan if a is None else a for a in (record.get("state_ages") or [])]
+        ages = record.get("state_ages") or []
         k = record.get("tick")
         others = record.get("foreign_ctl")
         foreign = None
@@ -196,8 +196,8 @@ class RunDigest:
             foreign = np.array([str(rid) in others for rid in self.robot_ids])
         self._tick(k if isinstance(k, int) and not isinstance(k, bool) else None,
                    float(record.get("lateness_s") or 0.0), int(record.get("missed") or 0),
-                   record.get("compute_s"), int(sum(bool(s) for s in saturated)), len(saturated),
-                   np.asarray(ages, float) if len(ages) == len(self.robot_ids) else None, foreign)
+                   record.get("compute_s"), _count_true(saturated), len(saturated), _ages(ages, len(self.robot_ids)),
+                   foreign)
 
     def on_event(self, event: Mapping[str, Any]) -> None:
         """One ``/controller/events`` record as logged."""
@@ -443,6 +443,23 @@ class RunDigest:
         stop = self._event("stop", last=True) or {}
         compute_s = float(stop.get("loop_s") or (t_end - t0))
         return json_ready(self.reducer.result(name, mode, compute_s, self.statistics()))
+
+
+def _count_true(flags: list) -> int:
+    """How many entries of a logged flag list are true."""
+    return sum(map(bool, flags))
+
+
+def _ages(ages: list, n: int) -> np.ndarray | None:
+    """A logged ``state_ages`` list (null: no state yet) as floats, NaN for null; None when it is
+    not one number per robot."""
+    if len(ages) != n:
+        return None
+    try:
+        return np.array(ages, float)  # None -> NaN
+    except (TypeError, ValueError):
+        return np.array([a if isinstance(a, (int, float)) and not isinstance(a, bool) else np.nan for a in ages],
+                        float)
 
 
 def _number(x: Any) -> bool:

@@ -165,3 +165,33 @@ def test_digest_memory_does_not_grow_with_the_run(lab):
         assert stats[str(rid)]["states_in_run"] == np.count_nonzero((mine >= t0) & (mine <= t_end)) > 580
     with pytest.raises(ValueError, match="keep_trajectory"):
         digest.trajectory()
+
+
+@pytest.mark.parametrize("feed", ["add", "extend"])
+def test_quantiles_keep_every_stride_th_value_of_the_whole_run(feed):
+    """The bounded sample is, whatever the pieces it is fed in, the values whose count is a
+    multiple of a power-of-two stride (between CAP/2 and CAP of them), with the exact count,
+    maximum and latest value."""
+    from fleet.log.accounting import Quantiles
+
+    q = Quantiles()
+    n = 5 * Quantiles.CAP + 123
+    values = np.arange(n, dtype=float)
+    rng = np.random.default_rng(3)
+    i = 0
+    while i < n:
+        piece = values[i:i + int(rng.integers(1, 700))].tolist()
+        if feed == "add":
+            for x in piece:
+                q.add(x)
+        else:
+            q.extend(piece)
+        i += len(piece)
+    kept = q.values
+    stride = int(kept[1] - kept[0])
+    assert stride == 8 and stride & (stride - 1) == 0
+    np.testing.assert_array_equal(kept, values[::stride])
+    assert Quantiles.CAP // 2 <= kept.size < Quantiles.CAP
+    assert (q.n, q.max, q.last) == (n, n - 1.0, n - 1.0)
+    q.extend([math.nan, -1.0])
+    assert q.max == n - 1.0 and q.last == -1.0 and q.n == n + 2

@@ -99,8 +99,33 @@ class Quantiles:
                 self._stride *= 2
 
     def extend(self, xs: Iterable[float]) -> None:
-        for x in xs:
-            self.add(x)
+        """:meth:`add` of every value, in order (what is kept is the same), by slices: the
+        values kept between two halvings of the buffer are every stride-th one."""
+        xs = xs if isinstance(xs, list) else list(xs)
+        size = len(xs)
+        if not size:
+            return
+        self.last = xs[-1]
+        top = max(xs)
+        if top != top:  # a NaN never becomes the maximum (nor does max() skip it)
+            top = max((x for x in xs if x == x), default=-math.inf)
+        if top > self.max:
+            self.max = top
+        i = 0
+        while i < size:
+            stride, buf = self._stride, self._buf
+            first = i + (-self.n) % stride  # the next value kept: the one whose count is a multiple of stride
+            room = self.CAP - len(buf)
+            fill = first + (room - 1) * stride  # the value that fills the buffer
+            if fill >= size:
+                buf.extend(xs[first:size:stride])
+                self.n += size - i
+                return
+            buf.extend(xs[first:fill + 1:stride])
+            self.n += fill + 1 - i
+            self._buf = buf[::2]
+            self._stride = stride * 2
+            i = fill + 1
 
     @property
     def values(self) -> np.ndarray:
@@ -192,54 +217,63 @@ class LinkAccount:
             self._ring_seq[slot] = seq
             self._ring_stamp[slot] = stamp
 
-    def _stamp_of(self, seq: int) -> float | None:
-        slot = seq % _STAMP_RING
-        return self._ring_stamp[slot] if self._ring_seq[slot] == seq else None
-
     def on_events(self, events: Sequence[Mapping[str, Any]]) -> None:
-        cmd, state, kinds, mark = self._cmd, self._state, self.kinds, _mark
-        if events:
-            last = events[-1]["t"]
-            if last > self.latest_t:
-                self.latest_t = last
+        if not events:
+            return
+        cmd, state, kinds = self._cmd, self._state, self.kinds
+        last = events[-1]["t"]
+        if last > self.latest_t:
+            self.latest_t = last
+        ring_seq, ring_stamp, series = self._ring_seq, self._ring_stamp, self.keep_series
+        # each distribution's values gathered in order and added at once (Quantiles.extend)
+        link_delays, path_delays, state_delays, delivery_delays = [], [], [], []
         for ev in events:
             name = ev["event"]
             kinds[name] = kinds.get(name, 0) + 1
             if name == "delayed":
                 seq, delay = ev["seq"], ev.get("delay")
                 if delay is not None:
-                    self.link_delays.add(delay)
-                if mark(cmd, seq, _DELAYED) and delay is not None:
-                    stamp = self._stamp_of(seq)
-                    if stamp is not None:
-                        self.path_delays.add(ev["t"] + delay - stamp)
+                    link_delays.append(delay)
+                if _mark(cmd, seq, _DELAYED) and delay is not None:
+                    slot = seq % _STAMP_RING
+                    if ring_seq[slot] == seq:
+                        path_delays.append(ev["t"] + delay - ring_stamp[slot])
             elif name == "state_delayed":
-                mark(state, ev["seq"], _STATE_OK)
+                _mark(state, ev["seq"], _STATE_OK)
                 delay = ev.get("delay")
                 if delay is not None:
-                    self.state_link_delays.add(delay)
+                    state_delays.append(delay)
             elif name == "delivered":
                 seq = ev["seq"]
-                if mark(cmd, seq, _DELIVERED):
+                if _mark(cmd, seq, _DELIVERED):
                     if seq < self._max_delivered:
                         self.reordered += 1
                     else:
                         self._max_delivered = seq
-                    stamp = self._stamp_of(seq)
-                    if stamp is not None:
-                        self.delivery_delays.add(ev["t"] - stamp)
-                        if self.keep_series:
-                            self.delivered_series.append((stamp, ev["t"] - stamp))
+                    slot = seq % _STAMP_RING
+                    if ring_seq[slot] == seq:
+                        delay = ev["t"] - ring_stamp[slot]
+                        delivery_delays.append(delay)
+                        if series:
+                            self.delivered_series.append((ring_stamp[slot], delay))
             elif name == "dropped":
-                mark(cmd, ev["seq"], _DROPPED)
-                if self.keep_series:
+                _mark(cmd, ev["seq"], _DROPPED)
+                if series:
                     self.event_times["dropped"].append(ev["t"])
             elif name == "state_dropped":
-                mark(state, ev["seq"], _STATE_LOST)
+                _mark(state, ev["seq"], _STATE_LOST)
             elif name == "rejected":
                 self.rejected += 1
-            elif self.keep_series and (name == "stale" or name == "watchdog"):
+            elif series and (name == "stale" or name == "watchdog"):
                 self.event_times[name].append(ev["t"])
+        if link_delays:
+            self.link_delays.extend(link_delays)
+        if path_delays:
+            self.path_delays.extend(path_delays)
+        if state_delays:
+            self.state_link_delays.extend(state_delays)
+        if delivery_delays:
+            self.delivery_delays.extend(delivery_delays)
 
     # -- counts
     @property

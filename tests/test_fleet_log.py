@@ -372,6 +372,34 @@ def test_link_stats_from_events(tmp_path):
     assert st.link_delay["n"] == 4
 
 
+def test_link_counts_kept_as_they_come_are_those_of_the_flags():
+    """sent, delivered, dropped, seen and the state counts, kept as each flag is set, equal the
+    counts of the per-seq flags (their definition) after any order of commands and events:
+    duplicates, deliveries before the command is logged, drops of delivered seqs, bad seqs."""
+    from fleet.log.accounting import LinkAccount
+
+    rng = np.random.default_rng(11)
+    acc = LinkAccount(1)
+    names = ["delayed", "dropped", "delivered", "executed", "state_delayed", "state_dropped", "rejected"]
+    for step in range(400):
+        if rng.random() < 0.3:
+            seq = int(rng.integers(-1, 60))
+            acc.on_command(seq, 0.1 * seq)
+        else:
+            events = [{"t": 0.1 * step, "event": str(rng.choice(names)), "seq": int(rng.integers(-1, 60)),
+                       "delay": 0.01} for _ in range(int(rng.integers(0, 6)))]
+            acc.on_events(events)
+        cmd = np.frombuffer(bytes(acc._cmd), np.uint8)  # copies: the flags must stay free to grow
+        state = np.frombuffer(bytes(acc._state), np.uint8)
+        assert acc.sent == np.count_nonzero(cmd & 1)
+        assert acc.delivered == np.count_nonzero((cmd & 3) == 3)
+        assert acc.dropped == np.count_nonzero(cmd & 4)
+        assert acc.seen == np.count_nonzero(cmd & 6) + acc.rejected
+        assert acc.states_reported == np.count_nonzero(state & 3)
+        assert acc.states_delivered == np.count_nonzero(state & 1)
+    assert acc.sent > 20 and acc.delivered > 10 and acc.dropped > 10 and acc.states_reported > 20
+
+
 def test_quaternion_from_yaw():
     for theta in (0.0, 0.3, -2.0, math.pi):
         q = quaternion_from_yaw(theta)

@@ -38,30 +38,18 @@ _STATE_OK = 1
 _STATE_LOST = 2
 
 
-def _mark(flags: bytearray, seq: int, bit: int) -> bool:
-    """Set ``bit`` of ``flags[seq]`` (growing the array); True if it was not set before."""
+def _mark(flags: bytearray, seq: int, bit: int) -> int:
+    """Set ``bit`` of ``flags[seq]`` (growing the array); the flags it had before (-1 for a
+    negative seq, which is not marked)."""
     if seq >= len(flags):
         if seq < 0:
-            return False
+            return -1
         flags.extend(bytes(max(seq + 1 - len(flags), len(flags) + 1024)))
+    elif seq < 0:
+        return -1
     old = flags[seq]
     flags[seq] = old | bit
-    return not old & bit
-
-
-def _count(flags: bytearray, bit: int) -> int:
-    # a view of the bytearray, not a copy (a live view counts every robot's at every tick); it
-    # is gone when this returns, so the bytearray can grow again
-    if not flags:
-        return 0
-    return int(np.count_nonzero(np.frombuffer(flags, np.uint8) & bit))
-
-
-def _count_all(flags: bytearray, bits: int) -> int:
-    """Entries with every one of ``bits`` set."""
-    if not flags:
-        return 0
-    return int(np.count_nonzero((np.frombuffer(flags, np.uint8) & bits) == bits))
+    return old
 
 
 class Quantiles:
@@ -185,6 +173,9 @@ class LinkAccount:
         self.robot_id = robot_id
         self._cmd = bytearray()
         self._state = bytearray()
+        # the counts of the flags, kept as they are set (a live view reads them every tick)
+        self._sent = self._delivered = self._dropped = self._seen = 0
+        self._states_reported = self._states_ok = 0
         self._ring_seq = array("q", [-1]) * _STAMP_RING  # C arrays: 16 KiB per robot, whatever the run
         self._ring_stamp = array("d", [0.0]) * _STAMP_RING
         self.kinds: dict[str, int] = {}
@@ -212,7 +203,11 @@ class LinkAccount:
     # -- inputs
     def on_command(self, seq: int, stamp: float) -> None:
         self.commands_logged += 1
-        if _mark(self._cmd, seq, _SENT):
+        old = _mark(self._cmd, seq, _SENT)
+        if old >= 0 and not old & _SENT:
+            self._sent += 1
+            if old & _DELAYED:
+                self._delivered += 1
             slot = seq % _STAMP_RING
             self._ring_seq[slot] = seq
             self._ring_stamp[slot] = stamp
@@ -227,6 +222,7 @@ class LinkAccount:
         ring_seq, ring_stamp, series = self._ring_seq, self._ring_stamp, self.keep_series
         # each distribution's values gathered in order and added at once (Quantiles.extend)
         link_delays, path_delays, state_delays, delivery_delays = [], [], [], []
+        delivered = dropped = seen = reported = states_ok = 0
         for ev in events:
             name = ev["event"]
             kinds[name] = kinds.get(name, 0) + 1
@@ -234,18 +230,29 @@ class LinkAccount:
                 seq, delay = ev["seq"], ev.get("delay")
                 if delay is not None:
                     link_delays.append(delay)
-                if _mark(cmd, seq, _DELAYED) and delay is not None:
-                    slot = seq % _STAMP_RING
-                    if ring_seq[slot] == seq:
-                        path_delays.append(ev["t"] + delay - ring_stamp[slot])
+                old = _mark(cmd, seq, _DELAYED)
+                if old >= 0 and not old & _DELAYED:
+                    if old & _SENT:
+                        delivered += 1
+                    if not old & _DROPPED:
+                        seen += 1
+                    if delay is not None:
+                        slot = seq % _STAMP_RING
+                        if ring_seq[slot] == seq:
+                            path_delays.append(ev["t"] + delay - ring_stamp[slot])
             elif name == "state_delayed":
-                _mark(state, ev["seq"], _STATE_OK)
+                old = _mark(state, ev["seq"], _STATE_OK)
+                if old >= 0 and not old & _STATE_OK:
+                    states_ok += 1
+                    if not old & _STATE_LOST:
+                        reported += 1
                 delay = ev.get("delay")
                 if delay is not None:
                     state_delays.append(delay)
             elif name == "delivered":
                 seq = ev["seq"]
-                if _mark(cmd, seq, _DELIVERED):
+                old = _mark(cmd, seq, _DELIVERED)
+                if old >= 0 and not old & _DELIVERED:
                     if seq < self._max_delivered:
                         self.reordered += 1
                     else:
@@ -257,15 +264,26 @@ class LinkAccount:
                         if series:
                             self.delivered_series.append((ring_stamp[slot], delay))
             elif name == "dropped":
-                _mark(cmd, ev["seq"], _DROPPED)
+                old = _mark(cmd, ev["seq"], _DROPPED)
+                if old >= 0 and not old & _DROPPED:
+                    dropped += 1
+                    if not old & _DELAYED:
+                        seen += 1
                 if series:
                     self.event_times["dropped"].append(ev["t"])
             elif name == "state_dropped":
-                _mark(state, ev["seq"], _STATE_LOST)
+                old = _mark(state, ev["seq"], _STATE_LOST)
+                if old >= 0 and not old & (_STATE_OK | _STATE_LOST):
+                    reported += 1
             elif name == "rejected":
                 self.rejected += 1
             elif series and (name == "stale" or name == "watchdog"):
                 self.event_times[name].append(ev["t"])
+        self._delivered += delivered
+        self._dropped += dropped
+        self._seen += seen
+        self._states_reported += reported
+        self._states_ok += states_ok
         if link_delays:
             self.link_delays.extend(link_delays)
         if path_delays:
@@ -279,23 +297,23 @@ class LinkAccount:
     @property
     def sent(self) -> int:
         """Distinct commands sent."""
-        return _count(self._cmd, _SENT)
+        return self._sent
 
     @property
     def delivered(self) -> int:
         """Distinct commands sent that the link delivered (each counted once, duplicates or not;
         a command the controller did not send -- another controller's -- is not one)."""
-        return _count_all(self._cmd, _SENT | _DELAYED)
+        return self._delivered
 
     @property
     def dropped(self) -> int:
         """Distinct commands the link lost."""
-        return _count(self._cmd, _DROPPED)
+        return self._dropped
 
     @property
     def seen(self) -> int:
         """Distinct commands the agent's link model saw (delivered or dropped), rejects included."""
-        return _count(self._cmd, _DELAYED | _DROPPED) + self.rejected
+        return self._seen + self.rejected
 
     @property
     def in_flight(self) -> int:
@@ -322,11 +340,11 @@ class LinkAccount:
 
     @property
     def states_reported(self) -> int:
-        return _count(self._state, _STATE_OK | _STATE_LOST)
+        return self._states_reported
 
     @property
     def states_delivered(self) -> int:
-        return _count(self._state, _STATE_OK)
+        return self._states_ok
 
     @property
     def uplink_delivery_ratio(self) -> float | None:

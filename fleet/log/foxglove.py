@@ -265,6 +265,7 @@ _PALETTE = ((0.122, 0.467, 0.706), (1.0, 0.498, 0.055), (0.173, 0.627, 0.173), (
             (0.549, 0.337, 0.294), (0.89, 0.467, 0.761), (0.498, 0.498, 0.498), (0.737, 0.741, 0.133),
             (0.09, 0.745, 0.812), (0.839, 0.153, 0.157))
 _GREY = (0.6, 0.6, 0.6)
+_GREY_COLORS = (_color(*_GREY, 0.3), _color(*_GREY, 1.0))  # a lost robot's (truth, pose)
 _DESIRED = _color(0.35, 0.55, 1.0, 0.45)
 _WHITE = _color(1.0, 1.0, 1.0, 0.9)
 
@@ -416,6 +417,8 @@ class FleetView:
         self.desired = np.asarray(desired_positions, float).reshape(len(self.robot_ids), 2)
         self.max_state_age_s = float(max_state_age_s)
         self.robots = {rid: _Robot(rid) for rid in self.robot_ids}
+        self._robot_colors = [(_color(*base, 0.3), _color(*base, 1.0))
+                              for base in (_PALETTE[k % len(_PALETTE)] for k in range(len(self.robot_ids)))]
         self._topics = {wire.robot_key(fleet_id, rid, leaf): (rid, leaf) for rid in self.robot_ids
                         for leaf in (wire.STATE, wire.TRUTH, wire.LINK)}
         self.undecodable = 0
@@ -429,17 +432,19 @@ class FleetView:
 
     # ------------------------------------------------------------------ inputs
 
-    def command(self, robot_id: int, payload: bytes) -> None:
-        """A command as sent (its seq and stamp feed the link accounting)."""
+    def command(self, robot_id: int, payload: bytes, command: wire.Command | None = None) -> None:
+        """A command as sent (its seq and stamp feed the link accounting): its ``payload``, or
+        ``command``, the same decoded (a sink's, from the loop: not decoded twice)."""
         robot = self.robots.get(robot_id)
         if robot is None:
             return
-        try:
-            cmd = wire.decode_command(payload)
-        except WireError:
-            self.undecodable += 1
-            return
-        robot.account.on_command(cmd.seq, cmd.stamp)
+        if command is None:
+            try:
+                command = wire.decode_command(payload)
+            except WireError:
+                self.undecodable += 1
+                return
+        robot.account.on_command(command.seq, command.stamp)
 
     def received(self, key: str, t: float, payload: bytes | None, message: Any = None) -> None:
         """A state, link batch or truth sample on ``key``, received at ``t`` [s] (as logged:
@@ -505,7 +510,7 @@ class FleetView:
         if isinstance(rows, list) and len(rows) == len(self.robot_ids):
             out = []
             for row in rows:
-                vals = [_num(v) for v in row] if isinstance(row, (list, tuple)) and len(row) == 3 else [None]
+                vals = _numbers(row, 3) if isinstance(row, (list, tuple)) and len(row) == 3 else [None]
                 out.append(None if None in vals else (vals[0], vals[1], vals[2]))
             return out
         return [self.robots[rid].pose for rid in self.robot_ids]
@@ -518,17 +523,18 @@ class FleetView:
         margins, errors = _numbers(diag.get("edge_margin"), m), _numbers(diag.get("distance_errors"), m)
         stale_edges = _flags(diag.get("stale_edges"), m)
         entities = []
+        colors, robots = self._robot_colors, self.robots
         for k, rid in enumerate(self.robot_ids):
-            robot = self.robots[rid]
-            base = _GREY if rid in lost else _PALETTE[k % len(_PALETTE)]
+            robot = robots[rid]
+            faint, solid = _GREY_COLORS if rid in lost else colors[k]  # shared: the same values every tick
             arrows, texts = [], []
             pose = poses[k]
             if robot.truth is not None:
-                arrows.append(_arrow(*robot.truth, _color(*base, 0.3), z=-0.01))
+                arrows.append(_arrow(*robot.truth, faint, z=-0.01))
             if pose is not None:
-                arrows.append(_arrow(*pose, _color(*base, 1.0)))
+                arrows.append(_arrow(*pose, solid))
                 label = str(rid) + (" lost" if rid in lost else "" if robot.following else " not following")
-                texts.append(_text(pose[0], pose[1], label, _color(*base, 1.0), z=0.2))
+                texts.append(_text(pose[0], pose[1], label, solid, z=0.2))
             entities.append(_entity(stamp, f"robot/{rid}", arrows=arrows, texts=texts))
         lines, texts = [], []
         for k, (a, b) in enumerate(self.edge_index):
@@ -546,10 +552,11 @@ class FleetView:
         known = [p for p in poses if p is not None]
         desired_lines = []
         if len(known) == len(poses) and poses:
-            fit = fit_shape(self.desired, np.array([(p[0], p[1]) for p in known]))
+            fit = fit_shape(self.desired, np.array([(p[0], p[1]) for p in known])).tolist()
             pts = []
             for a, b in self.edge_index:
-                pts += [_point(float(fit[a, 0]), float(fit[a, 1]), -0.02), _point(float(fit[b, 0]), float(fit[b, 1]), -0.02)]
+                (xa, ya), (xb, yb) = fit[a], fit[b]
+                pts += [_point(xa, ya, -0.02), _point(xb, yb, -0.02)]
             desired_lines.append(_lines(pts, _DESIRED, 0.012))
         entities.append(_entity(stamp, "desired", lines=desired_lines))
         return {"deletions": [], "entities": entities}

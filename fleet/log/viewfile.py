@@ -108,8 +108,8 @@ class ViewFileSink:
         self.out = out
 
     def commands(self, stamp: float, sent) -> None:
-        for robot_id, payload, _, _ in sent:
-            self.view.command(robot_id, payload)
+        for robot_id, payload, _, command in sent:
+            self.view.command(robot_id, payload, command)
 
     def received(self, item: Received) -> None:
         message = item.message  # decoded by the loop: the bytes are not needed (nor encoded)

@@ -58,6 +58,8 @@ MAX_QUEUE = 20_000
 QUIET_S = 0.003
 #: ... and waits until this long after it [s].
 AFTER_TICK_S = 0.002
+#: The tag of a command in the publisher's queue (beside events (t, name, fields), samples, ticks).
+_COMMAND = "command"
 #: The interpreter's switch interval while the view runs, at most [s].
 SWITCH_S = 0.001
 #: Messages the SDK buffers per viewer before it drops the oldest.
@@ -209,8 +211,8 @@ class LiveView:
         items.append(item)
 
     def commands(self, stamp: float, sent) -> None:
-        for robot_id, payload, _, _ in sent:
-            self._put((robot_id, payload))
+        for robot_id, payload, _, command in sent:
+            self._put((_COMMAND, robot_id, payload, command))
 
     def received(self, item: Received) -> None:
         self._put(item)
@@ -262,8 +264,8 @@ class LiveView:
             message = item.message  # decoded by the loop: the bytes are not needed (nor encoded)
             view.received(item.key, as_logged(item.t), item.payload if message is None else None, message)
         elif isinstance(item, tuple):
-            if len(item) == 2:
-                view.command(*item)
+            if item[0] is _COMMAND:
+                view.command(*item[1:])
             else:
                 self._log(view.event(event_record(*item)))
         else:  # a TickRecord

@@ -147,8 +147,48 @@ def test_scene_arrows_are_the_poses_the_law_ran_on_and_the_truth(recorded):
             assert (p["x"], p["y"]) == (x, y)
             assert_allclose(2 * math.atan2(q["z"], q["w"]), theta, atol=1e-12)
             assert truth_arrow["color"]["a"] < arrow["color"]["a"] == 1.0
+        # one line list of the edges on fresh states, coloured per point by margin; one of the stale ones, grey
         lines = entities["edges"]["lines"]
-        assert [line["color"] for line in lines] == [fx.margin_color(m) for m in rec["edge_margin"]]
+        stale = rec["stale_edges"]
+        fresh_margins = [m for m, st in zip(rec["edge_margin"], stale) if not st]
+        by_width = {line["thickness"]: line for line in lines}
+        assert len(by_width) == len(lines) and set(by_width) <= {fx.EDGE_THICKNESS, fx.STALE_EDGE_THICKNESS}
+        if fresh_margins:
+            line = by_width[fx.EDGE_THICKNESS]
+            assert line["colors"][::2] == line["colors"][1::2] == [fx.margin_color(m) for m in fresh_margins]
+            assert len(line["points"]) == 2 * len(fresh_margins)
+        if any(stale):
+            line = by_width[fx.STALE_EDGE_THICKNESS]
+            assert line["colors"] == [] and line["color"] == fx.margin_color(None)
+            assert len(line["points"]) == 2 * sum(stale)
+
+
+def test_a_large_formation_labels_the_edges_closest_to_a_bound():
+    """Every edge of the lab is labelled with its error; of 197, the 12 with the smallest
+    margins (an edge of unknown error or margin after them), each line still coloured, the
+    stale ones thin and grey."""
+    from fleet.config import load_config
+
+    config = load_config(Path(__file__).resolve().parents[1] / "configs" / "grid100.yaml")
+    view = fx.FleetView.from_config(config)
+    m = len(config.formation.edges)
+    rng = np.random.default_rng(2)
+    margins = rng.uniform(0.05, 1.0, m).tolist()
+    errors = rng.normal(0.0, 0.1, m).tolist()
+    margins[5], errors[7] = None, None
+    stale = [k in (3, 40) for k in range(m)]
+    diag = {"t": 1.0, "poses": config.initial_poses().tolist(), "edge_margin": margins, "distance_errors": errors,
+            "stale_edges": stale}
+    edges = next(e for e in view.scene(fx.foxglove_time(1.0), diag)["entities"] if e["id"] == "edges")
+    fresh, thin = edges["lines"]
+    assert len(fresh["points"]) == 2 * (m - 2) and fresh["thickness"] == fx.EDGE_THICKNESS
+    assert fresh["colors"][::2] == [fx.margin_color(margins[k]) for k in range(m) if not stale[k]]
+    a, b = view.edge_index[40]
+    assert thin["thickness"] == fx.STALE_EDGE_THICKNESS and thin["color"] == fx.margin_color(None)
+    assert thin["points"][2:] == [{"x": diag["poses"][i][0], "y": diag["poses"][i][1], "z": 0.0} for i in (a, b)]
+    assert len(edges["texts"]) == fx.EDGE_LABELS_MAX
+    order = sorted((k for k in range(m) if margins[k] is not None and errors[k] is not None), key=lambda k: margins[k])
+    assert [t["text"] for t in edges["texts"]] == [f"{errors[k]:+.3f}" for k in sorted(order[:12])]
 
 
 def test_margin_colours_run_green_yellow_red():

@@ -58,7 +58,7 @@ __all__ = [
     "SCENE_TOPIC", "EDGE_ERRORS_TOPIC", "ANGLE_ERRORS_TOPIC", "LINKS_TOPIC", "LOG_TOPIC", "FRAME",
     "SCENE_UPDATE_SCHEMA", "LOG_SCHEMA", "EDGE_ERRORS_SCHEMA", "ANGLE_ERRORS_SCHEMA", "LINK_STATS_SCHEMA",
     "VIEW_CHANNELS", "TICK_TOPICS", "LOG_LEVELS", "ViewMessage", "FleetView", "as_logged", "encode", "margin_color",
-    "fit_shape", "foxglove_time", "describe_event",
+    "fit_shape", "foxglove_time", "describe_event", "EDGE_LABELS_MAX",
 ]
 
 SCENE_TOPIC = "/fleet/scene"
@@ -245,6 +245,9 @@ def foxglove_time(t: float) -> dict[str, int]:
 
 _ZERO_DURATION = {"sec": 0, "nsec": 0}
 _LINE_LIST = 2
+#: Edges labelled with their distance error in the scene: all of a formation up to this many
+#: edges, otherwise the ones closest to a bound (as the figures' envelope panels do).
+EDGE_LABELS_MAX = 12
 
 
 def _pose(x: float, y: float, theta: float = 0.0, z: float = 0.0) -> dict[str, Any]:
@@ -266,6 +269,9 @@ _PALETTE = ((0.122, 0.467, 0.706), (1.0, 0.498, 0.055), (0.173, 0.627, 0.173), (
             (0.09, 0.745, 0.812), (0.839, 0.153, 0.157))
 _GREY = (0.6, 0.6, 0.6)
 _GREY_COLORS = (_color(*_GREY, 0.3), _color(*_GREY, 1.0))  # a lost robot's (truth, pose)
+_GREY_COLOR = _GREY_COLORS[1]
+#: Line widths of an edge in the scene [m]: measured on fresh states, and on a stale one.
+EDGE_THICKNESS, STALE_EDGE_THICKNESS = 0.03, 0.015
 _DESIRED = _color(0.35, 0.55, 1.0, 0.45)
 _WHITE = _color(1.0, 1.0, 1.0, 0.9)
 
@@ -360,6 +366,17 @@ def _flags(values: Any, n: int) -> list[bool]:
         return [False] * n
     out = [bool(x) for x in values[:n]]
     return out + [False] * (n - len(out))
+
+
+def _labelled_edges(margins: list[float | None], errors: list[float | None]) -> set[int] | None:
+    """The edges whose error the scene writes beside them: every one (None) up to
+    :data:`EDGE_LABELS_MAX` edges; beyond, the EDGE_LABELS_MAX closest to a bound (a hundred
+    robots' 197 labels cover the formation; every edge's colour still shows its margin)."""
+    if len(margins) <= EDGE_LABELS_MAX:
+        return None
+    known = [k for k, e in enumerate(errors) if e is not None]
+    known.sort(key=lambda k: (math.inf if margins[k] is None else margins[k], k))
+    return set(known[:EDGE_LABELS_MAX])
 
 
 def _robot_ids(items: Any) -> str:
@@ -536,18 +553,30 @@ class FleetView:
                 label = str(rid) + (" lost" if rid in lost else "" if robot.following else " not following")
                 texts.append(_text(pose[0], pose[1], label, solid, z=0.2))
             entities.append(_entity(stamp, f"robot/{rid}", arrows=arrows, texts=texts))
-        lines, texts = [], []
+        texts = []
+        labelled = _labelled_edges(margins, errors)
+        # two line lists, coloured per point: the edges measured on fresh states (thick, by their
+        # margin) and those on a stale one (thin, grey), each edge two consecutive points
+        fresh, fresh_colors, stale_points = [], [], []
         for k, (a, b) in enumerate(self.edge_index):
             pa, pb = poses[a], poses[b]
             if pa is None or pb is None:
                 continue
-            stale = stale_edges[k]
-            margin = None if stale else margins[k]
-            lines.append(_lines([_point(pa[0], pa[1]), _point(pb[0], pb[1])], margin_color(margin),
-                                0.015 if stale else 0.03))
+            ends = (_point(pa[0], pa[1]), _point(pb[0], pb[1]))
+            if stale_edges[k]:
+                stale_points += ends
+            else:
+                fresh += ends
+                color = margin_color(margins[k])
+                fresh_colors += (color, color)
             e = errors[k]
-            if e is not None:
+            if e is not None and (labelled is None or k in labelled):
                 texts.append(_text(0.5 * (pa[0] + pb[0]), 0.5 * (pa[1] + pb[1]), f"{e:+.3f}", _WHITE, z=0.05))
+        lines = []
+        if fresh:
+            lines.append({**_lines(fresh, fresh_colors[0], EDGE_THICKNESS), "colors": fresh_colors})
+        if stale_points:
+            lines.append(_lines(stale_points, _GREY_COLOR, STALE_EDGE_THICKNESS))
         entities.append(_entity(stamp, "edges", lines=lines, texts=texts))
         known = [p for p in poses if p is not None]
         desired_lines = []

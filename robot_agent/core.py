@@ -221,6 +221,9 @@ class AgentCore:
         self._first_report = float(self._next_report.min())
         self._state_seq = np.zeros(n, np.int64)
         self._events: list[list[dict[str, Any]]] = [[] for _ in range(n)]
+        # a robot whose pending events include one not in ROUTINE_EVENTS: its batch goes out at
+        # its next report (set by _note, the one way such an event is added)
+        self._notable = [False] * n
         # a routine batch goes out at a report from then on: robot id i's first at its report
         # (i - 1) modulo the reports in a batch period, so a fleet's batches are spread over the
         # period rather than all due at one report (at 100 robots, that burst on the agents made
@@ -270,8 +273,8 @@ class AgentCore:
                 cmds.append(command if command is not None else wire.decode_command(payload))
             except WireError as exc:
                 counts["rejected"][k] += 1
-                self._events[k].append({"t": max(t, float(self.start_times[k])), "event": "rejected", "seq": -1,
-                                        "reason": str(exc)[:_REASON_MAX]})
+                self._note(k, {"t": max(t, float(self.start_times[k])), "event": "rejected", "seq": -1,
+                               "reason": str(exc)[:_REASON_MAX]})
                 continue
             rows.append(k)
         if not rows:
@@ -306,7 +309,7 @@ class AgentCore:
         self._deadline[:] = _INF
         self._first_deadline = _INF
         for k in fresh.tolist():
-            self._events[k].append({"t": t, "event": "estop", "seq": int(self._cmd_seq[k])})
+            self._note(k, {"t": t, "event": "estop", "seq": int(self._cmd_seq[k])})
         if fresh.size:
             self._report(fresh, t, on_grid=False)
 
@@ -318,8 +321,8 @@ class AgentCore:
         self._process(t)
         for k, old in self.latch.on_gone(ctl):
             self._counts["released"][k] += 1
-            self._events[k].append({"t": max(t, float(self.start_times[k])), "event": "released",
-                                    "seq": int(self._cmd_seq[k]), "ctl": old, "reason": "gone"})
+            self._note(k, {"t": max(t, float(self.start_times[k])), "event": "released",
+                           "seq": int(self._cmd_seq[k]), "ctl": old, "reason": "gone"})
 
     def on_controller_alive(self, t: float, ctl: str) -> None:
         """Controller ``ctl``'s liveliness token is there at ``t`` [s] (again)."""
@@ -442,13 +445,21 @@ class AgentCore:
         outcome, self._cmd_seq[k] = judge(self.latch, k, bool(self._estopped[k]), int(self._cmd_seq[k]), cmd)
         counts[outcome][k] += 1
         if outcome == "foreign":
-            events.append({"t": td, "event": outcome, "seq": cmd.seq, "ctl": cmd.ctl})
+            self._note(k, {"t": td, "event": outcome, "seq": cmd.seq, "ctl": cmd.ctl})
             return
-        events.append({"t": td, "event": outcome, "seq": cmd.seq})
+        if outcome == "executed":
+            events.append({"t": td, "event": outcome, "seq": cmd.seq})
+        else:
+            self._note(k, {"t": td, "event": outcome, "seq": cmd.seq})
         if outcome == "executed":
             self._cmd_seq[k] = cmd.seq
             self._set_deadline(k, td + self.params.watchdog_s)
             self._pending[k].append((td, cmd.seq, cmd.v, cmd.w))
+
+    def _note(self, k: int, event: dict[str, Any]) -> None:
+        """Add an event outside ROUTINE_EVENTS to robot k's batch: the batch is due at its next report."""
+        self._events[k].append(event)
+        self._notable[k] = True
 
     def _watchdog(self, tw: float) -> None:
         """Robots whose watchdog expires at ``tw``: stopped (their integration stops them there)
@@ -457,11 +468,11 @@ class AgentCore:
         for k in rows.tolist():
             self._set_deadline(k, _INF)
             self._counts["watchdog_stops"][k] += 1
-            self._events[k].append({"t": tw, "event": "watchdog", "seq": int(self._cmd_seq[k])})
+            self._note(k, {"t": tw, "event": "watchdog", "seq": int(self._cmd_seq[k])})
         for k, old in self.latch.release(rows):
             self._counts["released"][k] += 1
-            self._events[k].append({"t": tw, "event": "released", "seq": int(self._cmd_seq[k]), "ctl": old,
-                                    "reason": "watchdog"})
+            self._note(k, {"t": tw, "event": "released", "seq": int(self._cmd_seq[k]), "ctl": old,
+                           "reason": "watchdog"})
 
     def _through_pending(self, rows: np.ndarray, t: float, commit: bool) -> FirmwareArrays:
         """Rows ``rows`` integrated to ``t`` through their executed commands."""
@@ -492,7 +503,7 @@ class AgentCore:
         s = self._fw.take(rows)
         counts = self._counts
         counts["reports_sent"][rows] += 1
-        seqs = self._state_seq[rows].copy()
+        seqs = self._state_seq[rows].tolist()
         self._state_seq[rows] += 1
         first, second = self.uplink.transmit_all(rows, tr)
         stopped = (s.stopped | s.estopped).tolist()
@@ -505,12 +516,13 @@ class AgentCore:
         # paused or ended its run: the log must get the fate of its last commands now)
         link_due = ((self._link_due[rows] <= tr) | (received == self._received_at_report[rows])).tolist()
         self._received_at_report[rows] = received
-        routine = ROUTINE_EVENTS
+        notable = self._notable
+        first, second = first.tolist(), second.tolist()
         for i, k in enumerate(rows.tolist()):
-            seq = int(seqs[i])
+            seq = seqs[i]
             state = wire.State(seq, tr, ox[i], oy[i], oth[i], v[i], w[i], cmd_seq[i], stopped[i], ctls[i])
             events = self._events[k]
-            arrivals = [a for a in (float(first[i]), float(second[i])) if a != _INF]
+            arrivals = [a for a in (first[i], second[i]) if a != _INF]
             if not arrivals:
                 counts["reports_dropped"][k] += 1
                 events.append({"t": tr, "event": "state_dropped", "seq": seq})
@@ -521,9 +533,10 @@ class AgentCore:
             rid = self.robot_ids[k]
             truth = wire.Truth(tr, x[i], y[i], th[i], v[i], w[i])
             self._outbox.append((rid, wire.TRUTH, None, truth))
-            if link_due[i] or any(ev["event"] not in routine for ev in events):
+            if link_due[i] or notable[k]:
                 self._outbox.append((rid, wire.LINK, None, {"robot": rid, "stamp": tr, "events": events}))
                 self._events[k] = []
+                notable[k] = False
                 self._link_due[k] = tr + LINK_BATCH_PERIOD_S
         if on_grid:
             self._report_k[rows] += 1

@@ -294,6 +294,26 @@ def test_independent_of_how_often_advance_is_called():
     assert ac.firmware_state == af.firmware_state
 
 
+def test_an_event_that_is_not_routine_goes_out_with_the_next_report():
+    """Over a noisy link (stale and duplicate copies) with a malformed command and a watchdog
+    stop at the end: every event outside ROUTINE_EVENTS is in the batch of the first report after
+    it (within one report period), while routine ones may wait for their batch period."""
+    from robot_agent.core import ROUTINE_EVENTS
+
+    agent = core(NOISY_NET)
+    commands = [(T0 + 0.1 * k + 0.003, cmd(k, T0 + 0.1 * k, 0.4, 0.1)) for k in range(100)]
+    commands.insert(50, (T0 + 5.0, b"\x93garbage"))
+    out = drive(agent, commands, T0 + 12.0, step=0.05)
+    batches = [wire.decode_link_batch(p) for p in split(out)["link"]]
+    notable = [(b["stamp"], ev) for b in batches for ev in b["events"] if ev["event"] not in ROUTINE_EVENTS]
+    kinds = {ev["event"] for _, ev in notable}
+    assert {"stale", "duplicate", "rejected", "watchdog", "released"} <= kinds
+    assert all(0.0 <= stamp - ev["t"] < AMIGO.report_period_s + 1e-9 for stamp, ev in notable)
+    waited = [stamp - ev["t"] for b in batches for stamp, ev in [(b["stamp"], e) for e in b["events"]]
+              if ev["event"] in ROUTINE_EVENTS]
+    assert max(waited) > 2 * AMIGO.report_period_s  # the routine ones did wait
+
+
 def test_time_going_back_is_clamped_and_noise_needs_rng():
     agent = core()
     agent.advance(T0 + 1.0)

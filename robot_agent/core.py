@@ -477,13 +477,19 @@ class AgentCore:
     def _through_pending(self, rows: np.ndarray, t: float, commit: bool) -> FirmwareArrays:
         """Rows ``rows`` integrated to ``t`` through their executed commands."""
         pending = [self._pending[k] for k in rows.tolist()]
-        width = max((len(p) for p in pending), default=0)
+        counts = [len(p) for p in pending]
+        width = max(counts, default=0)
         shape = (rows.size, width)
         ct, cs = np.full(shape, _INF), np.zeros(shape, np.int64)
         cv, cw = np.zeros(shape), np.zeros(shape)
-        for i, changes in enumerate(pending):
-            for j, (tc, seq, v, w) in enumerate(changes):
-                ct[i, j], cs[i, j], cv[i, j], cw[i, j] = tc, seq, v, w
+        if width:  # every row's changes into its row, left-aligned, in one assignment per column
+            flat = [change for changes in pending for change in changes]
+            row = np.repeat(np.arange(rows.size), counts)
+            col = np.arange(row.size) - np.repeat(np.cumsum(counts) - counts, counts)
+            ct[row, col] = [c[0] for c in flat]
+            cs[row, col] = [c[1] for c in flat]
+            cv[row, col] = [c[2] for c in flat]
+            cw[row, col] = [c[3] for c in flat]
         rngs = None if self._rngs is None else [self._rngs[k] for k in rows.tolist()]
         if not commit and rngs is not None:  # a look that must not consume the noise streams
             rngs = [np.random.Generator(type(g.bit_generator)()) for g in rngs]

@@ -48,6 +48,10 @@ __all__ = ["McapWriter", "LogWriteError", "MAGIC", "COMPRESSIONS"]
 
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "none")
+#: zstd's level for chunks: on a megabyte of a 100-robot run log's msgpack messages level 1 took
+#: 4.3 ms against 10.0 at the library's default 3, for 0.8 % more bytes (on the view's JSON, 2.3
+#: against 4.1 ms, and smaller); the recorder compresses on its thread beside the control loop.
+ZSTD_LEVEL = 1
 
 _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MESSAGE_INDEX, _CHUNK_INDEX = range(1, 9)
 _ATTACHMENT, _ATTACHMENT_INDEX, _STATISTICS, _METADATA, _METADATA_INDEX, _SUMMARY_OFFSET, _DATA_END = range(9, 16)
@@ -125,6 +129,7 @@ class McapWriter:
         self.stream = stream
         self.chunk_size = int(chunk_size)
         self.compression = "" if compression == "none" else compression
+        self._zstd = None  # the compressor, made at the first chunk
         self.max_backlog_bytes = int(max_backlog_bytes)
         self._chunk = _Chunk()
         self._schemas: list[bytes] = []  # records, for the summary
@@ -404,9 +409,11 @@ class McapWriter:
 
     def _compress(self, data: bytes) -> bytes:
         if self.compression == "zstd":
-            import zstandard
+            if self._zstd is None:
+                import zstandard
 
-            return zstandard.ZstdCompressor().compress(data)
+                self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+            return self._zstd.compress(data)
         if self.compression == "lz4":
             import lz4.frame
 

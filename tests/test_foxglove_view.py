@@ -265,6 +265,34 @@ def test_events_become_log_lines_with_levels():
         check(fx.LOG_SCHEMA, msg.message)
 
 
+@pytest.mark.process
+def test_the_view_a_child_process_writes_is_the_one_written_in_process(tmp_path):
+    """fleet-sim's view file, built in a child process from the loop's records, is byte for byte
+    the file the in-process sink writes for the same run."""
+    from fleet.log.viewfile import ViewFileProcess
+
+    config = lab_config()
+    with ViewFile(tmp_path / "here.mcap", {"mode": "sampled"}, config.source_text) as vf:
+        run_virtual(config, duration_s=4.0, sink=ViewFileSink(fx.FleetView.from_config(config), vf))
+    with ViewFileProcess(fx.FleetView.from_config(config), tmp_path / "child.mcap", {"mode": "sampled"},
+                         config.source_text) as sink:
+        run_virtual(config, duration_s=4.0, sink=sink)
+    here, child = (tmp_path / "here.mcap").read_bytes(), (tmp_path / "child.mcap").read_bytes()
+    assert child == here and sum(1 for m in read_view(tmp_path / "child.mcap") if m[0] == fx.SCENE_TOPIC) == 40
+
+
+@pytest.mark.process
+def test_a_view_process_that_cannot_write_fails_the_run_with_its_reason(tmp_path):
+    from fleet.log.viewfile import ViewFileProcess
+
+    config = lab_config()
+    (tmp_path / "file").write_text("not a folder")
+    with pytest.raises(OSError, match="run.mcap: File exists"):  # its folder is a file
+        with ViewFileProcess(fx.FleetView.from_config(config), tmp_path / "file" / "run.mcap") as sink:
+            run_virtual(config, duration_s=20.0, sink=sink)
+
+
+@pytest.mark.process
 def test_fleet_sim_sampled_writes_its_view(tmp_path, capsys):
     out = tmp_path / "sim"
     cfg = tmp_path / "lab.yaml"

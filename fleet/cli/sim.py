@@ -24,7 +24,7 @@ from fleet.config import BREACH_POLICIES, LAWS, FleetConfig, load_config
 from fleet.errors import ConfigError, RuntimeFault
 from fleet.log.foxglove import FleetView
 from fleet.log.summary import Trajectory, json_ready, summarize
-from fleet.log.viewfile import ViewFile, ViewFileSink
+from fleet.log.viewfile import ViewFileProcess
 from fleet.run.virtual import run_virtual
 
 PROG = "fleet-sim"
@@ -71,8 +71,8 @@ def simulate(config: FleetConfig, law: str, mode: str, duration: float | None,
         return run.summary(mode), run.trajectory
     meta = {"config_name": config.name, "fleet_id": config.fleet_id, "mode": mode, "law": law}
     try:
-        with ViewFile(view_path, meta, config.source_text or None) as out:
-            run = run_virtual(config, law, duration, sink=ViewFileSink(FleetView.from_config(config), out))
+        with ViewFileProcess(FleetView.from_config(config), view_path, meta, config.source_text or None) as sink:
+            run = run_virtual(config, law, duration, sink=sink)
     except OSError as exc:
         raise RuntimeFault(f"cannot write {view_path}: {exc.strerror or exc}") from None
     return run.summary(mode), run.trajectory

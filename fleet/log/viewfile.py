@@ -12,6 +12,7 @@ and a ``fleet-view`` metadata record.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 from collections import Counter
 from collections.abc import Iterable, Mapping
@@ -35,7 +36,8 @@ from fleet.log.summary import json_ready
 from fleet.net import wire
 from fleet.net.samples import Received
 
-__all__ = ["VIEW_METADATA", "ViewFile", "ViewFileSink", "feed_view", "export_foxglove_mcap", "event_record"]
+__all__ = ["VIEW_METADATA", "ViewFile", "ViewFileSink", "ViewFileProcess", "feed_view", "export_foxglove_mcap",
+           "event_record"]
 
 #: Name of the view file's metadata record.
 VIEW_METADATA = "fleet-view"
@@ -119,13 +121,141 @@ class ViewFileSink:
         pass
 
     def tick(self, record) -> None:
-        self.out.write(self.view.tick(record.diagnostics()))
+        self.diagnostics(record.diagnostics())
+
+    def diagnostics(self, record: Mapping[str, Any]) -> None:
+        """A tick's diagnostics record (:meth:`fleet.run.loop.TickRecord.diagnostics`)."""
+        self.out.write(self.view.tick(record))
 
     def event(self, t: float, name: str, **fields: Any) -> None:
         self.out.write(self.view.event(event_record(t, name, fields)))
 
     def flush_point(self) -> None:
         pass
+
+
+_COMMANDS, _SAMPLE, _TICK, _EVENT = range(4)
+_ENDED = "the view's process ended early"
+
+
+class ViewFileProcess:
+    """A run sink writing the view of a run in a child process: the loop's records go there a
+    tick at a time (through a pipe, which holds the loop back when the child falls behind), and
+    the child feeds them, in the loop's order, to a :class:`ViewFileSink` on its own
+    :class:`ViewFile` -- the same builders and file, on the machine's other core (a 100-robot
+    view takes as long to build as the virtual run it shows).
+
+    A context manager: leaving it, the child finishes the file (also after an error of the run);
+    a child that cannot write the file raises OSError, as :class:`ViewFile` would in process.
+    """
+
+    def __init__(self, view: FleetView, path: str | os.PathLike[str], metadata: Mapping[str, str] | None = None,
+                 config_text: str | None = None) -> None:
+        self.view = view
+        self.path = Path(path)
+        self.metadata = metadata
+        self.config_text = config_text
+        self._batch: list[tuple] = []
+        self._conn = None
+        self._proc = None
+
+    def __enter__(self) -> ViewFileProcess:
+        methods = multiprocessing.get_all_start_methods()
+        ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")  # fork: nothing to import again
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_write_view, name="fleet-view",
+                                 args=(child, self.view, self.path, self.metadata, self.config_text), daemon=True)
+        self._proc.start()
+        child.close()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        failure = None
+        try:
+            self._conn.send(self._batch)
+            self._conn.send(None)
+            failure = self._conn.recv()[1]
+        except (OSError, EOFError):
+            failure = self._failure()
+        finally:
+            self._conn.close()
+            self._proc.join()
+        if failure is not None and exc[0] is None:
+            raise OSError(f"{self.path}: {failure}")
+
+    def _send(self) -> None:
+        batch, self._batch = self._batch, []
+        try:
+            self._conn.send(batch)
+        except OSError:  # the child stopped (it could not write the file): why, if it said
+            raise OSError(f"{self.path}: {self._failure()}") from None
+
+    def _failure(self) -> str:
+        try:
+            if self._conn.poll(5.0):
+                return self._conn.recv()[1] or _ENDED
+        except (OSError, EOFError):
+            pass
+        return _ENDED
+
+    # the sink interface (fleet.run.loop.RunSink)
+    def commands(self, stamp: float, sent) -> None:
+        self._batch.append((_COMMANDS, [(rid, payload, command) for rid, payload, _, command in sent]))
+
+    def received(self, item: Received) -> None:
+        message = item.message
+        self._batch.append((_SAMPLE, item.key, item.t, item.payload if message is None else None, message))
+
+    def estop(self, payload: bytes, t: float) -> None:
+        pass
+
+    def tick(self, record) -> None:
+        self._batch.append((_TICK, record.diagnostics()))
+        self._send()
+
+    def event(self, t: float, name: str, **fields: Any) -> None:
+        self._batch.append((_EVENT, t, name, fields))
+
+    def flush_point(self) -> None:
+        pass
+
+
+def _write_view(conn, view: FleetView, path: Path, metadata, config_text) -> None:
+    """The child of :class:`ViewFileProcess`: batches from ``conn`` into a view file, until None
+    (or the parent's end); then ``(status, failure)`` back, failure None when the file is whole."""
+    failure = None
+    try:
+        with ViewFile(path, metadata, config_text) as out:
+            sink = ViewFileSink(view, out)
+            while True:
+                try:
+                    batch = conn.recv()
+                except EOFError:  # the parent is gone: finish what came
+                    break
+                if batch is None:
+                    break
+                for record in batch:
+                    kind = record[0]
+                    if kind == _SAMPLE:
+                        _, key, t, payload, message = record
+                        view.received(key, as_logged(t), payload, message)
+                    elif kind == _COMMANDS:
+                        for rid, payload, command in record[1]:
+                            view.command(rid, payload, command)
+                    elif kind == _TICK:
+                        sink.diagnostics(record[1])
+                    else:
+                        _, t, name, fields = record
+                        sink.event(t, name, **fields)
+    except OSError as exc:
+        failure = exc.strerror or str(exc)
+    except Exception as exc:  # reported to the parent, which raises it
+        failure = f"{type(exc).__name__}: {exc}"
+    try:
+        conn.send(("done", failure))
+    except OSError:
+        pass
+    conn.close()
 
 
 def feed_view(view: FleetView, messages: Iterable) -> Iterable[ViewMessage]:

@@ -21,6 +21,7 @@ from fleet.log.accounting import LINK_SETTLE_S
 from fleet.log.reader import (
     POSE_IN_FRAME_SCHEMA,
     csv_name,
+    info_dict,
     link_stats,
     quaternion_from_yaw,
     read_log,
@@ -324,6 +325,16 @@ def test_synthetic_log_summary_matches_an_independent_computation(synthetic_log,
     assert summary["delivery_ratio"] == pytest.approx(expected["delivery_ratio"], abs=1e-12)
     assert 0.9 < summary["delivery_ratio"] < 1.0  # 3 % downlink loss
     assert summary == read_log(synthetic_log).recorded_summary  # and the log's own attachment agrees
+
+
+def test_a_log_read_without_summarising_has_the_same_statistics_and_summary(synthetic_log):
+    """info reads without aligning the ground truth: the same link statistics and run window;
+    asked for the summary all the same, the log is read again and gives the same one."""
+    quick, full = read_log(synthetic_log, keep_messages=False, summarise=False), read_log(synthetic_log,
+                                                                                        keep_messages=False)
+    assert quick.digest(ground_truth=False).reducer.samples == 0 < full.digest().reducer.samples
+    assert info_dict(quick) == info_dict(full)
+    assert quick.summary() == full.summary() == read_log(synthetic_log).recorded_summary
 
 
 def test_truncated_synthetic_log(synthetic_log, tmp_path, capsys):

@@ -133,13 +133,13 @@ class _Bar:
         self.progress.stop()
 
 
-def _read(path: str, quiet: bool, keep_messages: bool = True) -> FleetLog:
+def _read(path: str, quiet: bool, keep_messages: bool = True, summarise: bool = True) -> FleetLog:
     """Read the log in one pass; ``keep_messages=False`` (info, summary) in memory that does not
-    grow with the log."""
+    grow with the log; ``summarise=False`` (info) without reducing the ground truth."""
     p = check_mcap(path)
     size = p.stat().st_size
     with _progress(size, f"reading {p.name}", quiet) as cb:
-        log = read_log(p, progress=cb, keep_messages=keep_messages)
+        log = read_log(p, progress=cb, keep_messages=keep_messages, summarise=summarise)
     if log.truncated:
         print(f"{PROG}: warning: {p} is truncated ({log.error}); read {log.message_count} messages "
               f"up to the last complete chunk", file=sys.stderr)
@@ -165,7 +165,7 @@ def _fmt(x: Any, scale: float = 1.0, digits: int = 1) -> str:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    log = _read(args.log, args.quiet, keep_messages=False)
+    log = _read(args.log, args.quiet, keep_messages=False, summarise=False)
     info = info_dict(log, Path(args.log).stat().st_size)
     if args.json:
         print(json.dumps(info, indent=2))

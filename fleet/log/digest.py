@@ -58,11 +58,14 @@ class RunDigest:
     keep_series : the link accounts keep their timelines (:class:`LinkAccount`).
     links : link accounts to use (and add the run's robots to): a log reader feeds them once
         for its own statistics and the digest's.
+    ground_truth : align and reduce the ground truth (False: the run statistics only, for a
+        reader that shows no summary -- ``fleet-log info`` -- and :meth:`summary` raises).
     """
 
     def __init__(self, fleet_id: str, setup: ControlSetup, law: str,
                  max_state_age_s: float = DEFAULT_MAX_STATE_AGE_S, keep_trajectory: bool = False,
-                 keep_series: bool = False, links: dict[int, LinkAccount] | None = None) -> None:
+                 keep_series: bool = False, links: dict[int, LinkAccount] | None = None,
+                 ground_truth: bool = True) -> None:
         self.fleet_id = fleet_id
         self.setup = setup
         self.law = law
@@ -78,6 +81,7 @@ class RunDigest:
                 shared[rid] = LinkAccount(rid, keep_series)
         #: the run's robots' link accounts (shared with a log reader that feeds them itself)
         self.links = {rid: shared[rid] for rid in self.robot_ids}
+        self.ground_truth = bool(ground_truth)
         self.aligner = TruthAligner(self.robot_ids)
         self.reducer = SummaryReducer(setup, law)
         self.keep_trajectory = bool(keep_trajectory)
@@ -159,7 +163,8 @@ class RunDigest:
             self.undecodable += 1
 
     def on_truth(self, robot_id: int, stamp: float, x: float, y: float, theta: float) -> None:
-        self.aligner.add(robot_id, stamp, x, y, theta)
+        if self.ground_truth:
+            self.aligner.add(robot_id, stamp, x, y, theta)
 
     def on_link(self, robot_id: int, events: list) -> None:
         account = self.links.get(robot_id)
@@ -249,11 +254,12 @@ class RunDigest:
         horizon = self._horizon()
         if horizon is None and not final:
             return
-        blocks = self.aligner.finish() if final else self.aligner.ready(horizon)
-        for t, poses in blocks:
-            self.reducer.add(t, poses)
-            if self.keep_trajectory:
-                self._blocks.append((t, poses))
+        if self.ground_truth:
+            blocks = self.aligner.finish() if final else self.aligner.ready(horizon)
+            for t, poses in blocks:
+                self.reducer.add(t, poses)
+                if self.keep_trajectory:
+                    self._blocks.append((t, poses))
         self._count_states(None if final else horizon)
 
     def _rate(self) -> float:
@@ -436,6 +442,8 @@ class RunDigest:
         ValueError
             No run recorded, or no ground truth of some robot in it.
         """
+        if not self.ground_truth:
+            raise ValueError("this digest did not take the ground truth (ground_truth=False)")
         t0, t_end = self.window()
         self.finish()
         if self.reducer.samples == 0:

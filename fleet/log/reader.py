@@ -169,10 +169,11 @@ class FleetLog:
     """
 
     def __init__(self, contents: LogContents | None = None, *, path: str | os.PathLike[str] | None = None,
-                 keep_messages: bool = True) -> None:
+                 keep_messages: bool = True, summarise: bool = True) -> None:
         self.contents = contents if contents is not None else LogContents(path=Path(path or ""))
         self.path = self.contents.path
         self.keep_messages = bool(keep_messages)
+        self.summarise = bool(summarise)
         self.fleet_id: str | None = None
         self.robots: dict[int, RobotStreams] = {}
         self.diagnostics: list[tuple[float, dict]] = []
@@ -343,7 +344,7 @@ class FleetLog:
 
     def _on_truth(self, route: _Route, log_t: float, pub_t: float, data: bytes) -> None:
         route.tally.truth += 1
-        if route.digest is not None:
+        if route.digest is not None and route.digest.ground_truth:
             stamp, x, y, theta, _, _ = wire.truth_fields(data)
             route.digest.on_truth(route.robot, stamp, x, y, theta)
 
@@ -397,7 +398,8 @@ class FleetLog:
         if self.config is not None and self._digest is None and not self._digest_missed:
             config = self.config
             self._digest = RunDigest(config.fleet_id, config.control, self.law(), config.runtime.max_state_age_s,
-                                     keep_series=self.keep_messages, links=self.accounts)
+                                     keep_series=self.keep_messages, links=self.accounts,
+                                     ground_truth=self.summarise)
             for route in self._by_topic.values():
                 self._attach_digest(route)
 
@@ -475,11 +477,13 @@ class FleetLog:
         return next((ev for _, ev in reversed(self.events)
                      if isinstance(ev, dict) and ev.get("event") == "stop"), {})
 
-    def digest(self) -> RunDigest:
+    def digest(self, ground_truth: bool = True) -> RunDigest:
         """The log's records through :class:`fleet.log.digest.RunDigest` (what the run's own
         summary came from), fed during the read. A log whose configuration came after its first
-        messages is read a second time for it."""
-        if self._digest is None or self._digest_missed:
+        messages is read a second time for it, as is one read without summarising when
+        ``ground_truth`` (the summary) is asked for."""
+        if (self._digest is None or self._digest_missed
+                or (ground_truth and not self._digest.ground_truth)):
             config = self.require_config()
             if self.keep_messages or not self.path.name:
                 again = FleetLog(LogContents(self.path, self.contents.profile, self.contents.library,
@@ -505,7 +509,7 @@ class FleetLog:
         ``start`` event falls back to its tick times (diagnostics, else commands).
         """
         try:
-            t0, t_end = self.digest().window()
+            t0, t_end = self.digest(ground_truth=False).window()
             source = "events"
         except ValueError:
             ticks = self.tick_times()
@@ -588,8 +592,8 @@ def summary_from_log(source: str | os.PathLike[str] | LogContents) -> dict:
     return log.summary()
 
 
-def _scan(path: Path, progress: Callable[[int], None] | None, keep_messages: bool) -> FleetLog:
-    log = FleetLog(path=path, keep_messages=keep_messages)
+def _scan(path: Path, progress: Callable[[int], None] | None, keep_messages: bool, summarise: bool = True) -> FleetLog:
+    log = FleetLog(path=path, keep_messages=keep_messages, summarise=summarise)
     # A read allocates a few dicts per message and frees them at once: no reference cycles to
     # find, so the cyclic collector's passes over the growing heap are pure cost (10-20 %).
     collecting = gc.isenabled()
@@ -608,18 +612,20 @@ def _scan(path: Path, progress: Callable[[int], None] | None, keep_messages: boo
 
 
 def read_log(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None,
-             keep_messages: bool = True) -> FleetLog:
+             keep_messages: bool = True, summarise: bool = True) -> FleetLog:
     """Read a fleet log as far as it goes, in one pass.
 
     ``keep_messages=False`` keeps only what ``info`` and ``summary`` need: memory independent
-    of the log's length.
+    of the log's length. ``summarise=False`` leaves out the ground truth's alignment and
+    reduction, which only the summary needs (``info``: a fifth of the read); asked for the
+    summary later, such a log is read again.
 
     Raises
     ------
     LogFileError
         Missing, unreadable or not an MCAP file.
     """
-    return _scan(check_mcap(path), progress, keep_messages)
+    return _scan(check_mcap(path), progress, keep_messages, summarise)
 
 
 # ---------------------------------------------------------------------- statistics

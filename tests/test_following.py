@@ -69,6 +69,26 @@ def test_stop_policy_a_stale_robot_is_a_fault_naming_it():
     assert monitor.stale_edges() == [True, False, True]
 
 
+def test_many_robots_not_following_make_one_short_line():
+    """An agent of hundreds of robots that falls behind: the fault's line names them as id ranges,
+    one clause per reason, not one clause per robot; every robot still has its own event."""
+    ids = list(range(1, 301))
+    monitor = FleetMonitor(ids, [(i, i + 1) for i in ids[:-1]], "stop", max_state_age_s=1.0)
+    for rid in ids:
+        monitor.on_alive(0.0, rid, running=False)
+        monitor.on_state(rid)
+    ages = np.full(300, 0.1)
+    ages[100:200] = np.linspace(1.003, 1.014, 100)  # robots 101-200 behind
+    ages[250:252] = np.nan  # 251, 252: nothing yet
+    foreign = {290: "other"}
+    mask = not_following(ages, np.array([rid in foreign for rid in ids]), 1.0)
+    events, fault = monitor.following(10.0, mask, ages, foreign)
+    assert len(events) == 103 and {e.fields["robot"] for e in events} == {*range(101, 201), 251, 252, 290}
+    assert fault.message == ("robots 101-200,251-252,290 not following (runtime.max_state_age_s = 1 s): "
+                             "robots 101-200: newest states 1.00-1.01 s old; robots 251-252: no state received; "
+                             "robot 290: reports show controller other, not this one; every robot stopped")
+
+
 def test_continue_policy_flags_reports_of_another_controller_and_rejoins():
     monitor = _monitor("continue")
     ages = np.array([0.1, 0.1, 0.1])

@@ -625,6 +625,7 @@ class FleetMonitor:
             return events, None
         index = {rid: k for k, rid in enumerate(ids)}
         details = []
+        by_reason: dict[tuple[str, str | None], list[tuple[int, float]]] = {}  # the fault's line, grouped
         for rid in new:
             self.not_following[rid] = t
             age = float(state_ages[index[rid]])
@@ -636,15 +637,32 @@ class FleetMonitor:
                 detail = f"newest state {age:.2f} s old (runtime.max_state_age_s = {self.max_state_age_s:g} s)"
             else:
                 reason, detail = "state_age", "no state received"
-            details.append(f"robot {rid}: {detail}" if len(new) > 1 else detail)
+            details.append(detail)
+            by_reason.setdefault((reason if math.isfinite(age) or other else "none", other), []).append((rid, age))
             events.append(Event(t, "not_following", {
                 "robot": rid, "reason": reason, "state_age_s": age, "ctl": other,
                 "policy": self.not_following_policy, "edges": [e for e in self.edges if rid in e],
                 "message": detail}))
         if self.not_following_policy in ("continue", RECORD):
             return events, None
-        who = ("robot " if len(new) == 1 else "robots ") + ", ".join(map(str, new))
-        return events, Fault("not_following", f"{who} not following: {'; '.join(details)}; every robot stopped")
+        if len(new) == 1:
+            return events, Fault("not_following", f"robot {new[0]} not following: {details[0]}; every robot stopped")
+        # many robots (an agent of hundreds that fell behind): one clause per reason, ids as ranges
+        clauses = []
+        for (reason, other), rows in by_reason.items():
+            who = ("robot " if len(rows) == 1 else "robots ") + format_id_list([rid for rid, _ in rows])
+            if other is not None:
+                clauses.append(f"{who}: reports show controller {other}, not this one")
+            elif reason == "none":
+                clauses.append(f"{who}: no state received")
+            else:
+                lo, hi = min(a for _, a in rows), max(a for _, a in rows)
+                ages = f"{lo:.2f} s" if f"{lo:.2f}" == f"{hi:.2f}" else f"{lo:.2f}-{hi:.2f} s"
+                clauses.append(f"{who}: newest state{'s' if len(rows) > 1 else ''} {ages} old")
+        limit = f" (runtime.max_state_age_s = {self.max_state_age_s:g} s)" if any(
+            r == "state_age" for r, _ in by_reason) else ""
+        return events, Fault("not_following", f"robots {format_id_list(new)} not following{limit}: "
+                                              f"{'; '.join(clauses)}; every robot stopped")
 
     def next_check(self, t: float, mask: np.ndarray, state_ages: np.ndarray) -> float:
         """When the first robot following at ``t`` [s] would stop following by its state's age

@@ -191,6 +191,19 @@ def test_a_large_formation_labels_the_edges_closest_to_a_bound():
     assert [t["text"] for t in edges["texts"]] == [f"{errors[k]:+.3f}" for k in sorted(order[:12])]
 
 
+def test_the_views_diagnostics_are_the_full_records_fields():
+    """The view's sinks build the tick record with only the fields the view reads: each is the
+    full record's value (the export of a log, which has the full records, gives the same view)."""
+    from fleet.run.protocol import VIEW_DIAGNOSTICS
+
+    ticks = []
+    run_virtual(lab_config(), duration_s=1.0, on_tick=ticks.append)
+    for record in ticks:
+        full, view = record.diagnostics(), record.diagnostics(view=True)
+        assert tuple(view) == VIEW_DIAGNOSTICS and view == {k: full[k] for k in VIEW_DIAGNOSTICS}
+        assert "rigidity_eig" in full and "rigidity_eig" not in view
+
+
 def test_margin_colours_run_green_yellow_red():
     assert fx.margin_color(1.0) == {"r": 0.0, "g": 1.0, "b": 0.0, "a": 1.0}
     assert fx.margin_color(0.5) == {"r": 1.0, "g": 1.0, "b": 0.0, "a": 1.0}

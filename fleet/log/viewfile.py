@@ -121,7 +121,7 @@ class ViewFileSink:
         pass
 
     def tick(self, record) -> None:
-        self.diagnostics(record.diagnostics())
+        self.diagnostics(record.diagnostics(view=True))
 
     def diagnostics(self, record: Mapping[str, Any]) -> None:
         """A tick's diagnostics record (:meth:`fleet.run.loop.TickRecord.diagnostics`)."""
@@ -210,7 +210,7 @@ class ViewFileProcess:
         pass
 
     def tick(self, record) -> None:
-        self._batch.append((_TICK, record.diagnostics()))
+        self._batch.append((_TICK, record.diagnostics(view=True)))
         self._send()
 
     def event(self, t: float, name: str, **fields: Any) -> None:

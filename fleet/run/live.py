@@ -270,7 +270,7 @@ class LiveView:
                 self._log(view.event(event_record(*item)))
         else:  # a TickRecord
             subscribed = [topic for topic, ch in self._channels.items() if topic != LOG_TOPIC and ch.has_sinks()]
-            self._log(view.tick(item.diagnostics(), subscribed))
+            self._log(view.tick(item.diagnostics(view=True), subscribed))
 
     def _keep_clear_of_tick(self) -> None:
         """Wait until the next tick is past if it is due within :data:`QUIET_S`."""

@@ -178,13 +178,15 @@ class TickRecord:
     def worst_margin(self) -> float:
         return float(min(np.min(self.edge_margin), np.min(self.angle_margin)))
 
-    def diagnostics(self) -> dict[str, Any]:
+    def diagnostics(self, view: bool = False) -> dict[str, Any]:
+        """The tick's diagnostics record (``view``: the fields the Foxglove view reads only,
+        :func:`fleet.run.protocol.diagnostics_record`)."""
         return diagnostics_record(
             t=self.t, t_run=self.t_run, tick=self.k, lateness_s=self.lateness_s, missed=self.missed,
             compute_s=self.compute_s, out=self.out, controller=self.controller, edge_margin=self.edge_margin,
             angle_margin=self.angle_margin, edge_breach=self.edge_breach, angle_breach=self.angle_breach,
             state_ages=self.state_ages, cmd_lag=self.cmd_lag, lost=self.lost, stale_edges=self.stale_edges,
-            not_following=self.not_following, foreign_ctl=self.foreign_ctl)
+            not_following=self.not_following, foreign_ctl=self.foreign_ctl, view=view)
 
 
 @dataclass(frozen=True)

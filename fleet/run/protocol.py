@@ -46,7 +46,7 @@ __all__ = [
     "RIGIDITY_TICK_EDGES", "BREACH_POLICIES", "REJOIN_MARGIN", "REJOIN_SETTLE_S", "REJOIN_ABORT_MARGIN",
     "REJOIN_RAMP_S", "CHECK_SLACK_S", "RECORD",
     "tick_count", "schedule_start", "TickSchedule",
-    "Event", "finite_list", "breach_flags", "diagnostics_record",
+    "Event", "finite_list", "breach_flags", "diagnostics_record", "VIEW_DIAGNOSTICS",
     "BreachTracker", "BreachPolicy", "FleetMonitor", "Fault", "LoopHealth", "StopConfirmation", "not_following",
 ]
 
@@ -199,13 +199,34 @@ def diagnostics_record(*, t: float, t_run: float, tick: int, lateness_s: float, 
                        angle_margin: np.ndarray, edge_breach: np.ndarray, angle_breach: np.ndarray,
                        state_ages: np.ndarray, cmd_lag: np.ndarray, lost: Sequence[int],
                        stale_edges: Sequence[bool], not_following: np.ndarray | None = None,
-                       foreign_ctl: dict[int, str] | None = None) -> dict[str, Any]:
+                       foreign_ctl: dict[int, str] | None = None, view: bool = False) -> dict[str, Any]:
     """One tick's diagnostics record (:data:`fleet.log.layout.DIAGNOSTICS_SCHEMA`); robots not
-    following and the other controllers robots report are sparse (ids; id -> ctl)."""
+    following and the other controllers robots report are sparse (ids; id -> ctl).
+
+    ``view``: only the fields the Foxglove view reads (:data:`VIEW_DIAGNOSTICS`), for its sinks:
+    not the rigidity eigenvalue (a sparse eigensolve every few ticks of a large formation), the
+    barrier internals, the commands or the layers' diagnostics."""
     law = out.law
     ppc = controller.setup.ppc
     beta = ppc.beta(t_run)
     bounds = controller.bounds
+    if view:
+        return {
+            "t": t, "t_run": t_run, "tick": tick, "lateness_s": lateness_s, "missed": missed,
+            "distance_errors": finite_list(law.distance_errors),
+            "alpha_upper": finite_list(bounds.alpha_upper(beta)),
+            "alpha_lower": finite_list(bounds.alpha_lower(beta)),
+            "theta_error": finite_list(law.theta_error),
+            "theta_bound": (finite_list(ppc.theta_max * ppc.beta_theta(t_run)) if controller.law.heading_envelope
+                            else [None] * len(law.theta_error)),
+            "edge_margin": finite_list(edge_margin), "angle_margin": finite_list(angle_margin),
+            "state_ages": finite_list(state_ages), "cmd_lag": [int(x) for x in cmd_lag],
+            "edge_breach": np.asarray(edge_breach, bool).tolist(),
+            "angle_breach": np.asarray(angle_breach, bool).tolist(),
+            "lost": list(lost), "stale_edges": list(stale_edges),
+            "foreign_ctl": {str(rid): ctl for rid, ctl in (foreign_ctl or {}).items()},
+            **_poses(out),
+        }
     return {
         "t": t, "t_run": t_run, "tick": tick, "lateness_s": lateness_s, "missed": missed, "compute_s": compute_s,
         "distance_errors": finite_list(law.distance_errors),
@@ -227,6 +248,12 @@ def diagnostics_record(*, t: float, t_run: float, tick: int, lateness_s: float, 
         "foreign_ctl": {str(rid): ctl for rid, ctl in (foreign_ctl or {}).items()},
         **_layers(out), **_poses(out),
     }
+
+
+#: The diagnostics fields the Foxglove view reads (``diagnostics_record(view=True)``).
+VIEW_DIAGNOSTICS = ("t", "t_run", "tick", "lateness_s", "missed", "distance_errors", "alpha_upper", "alpha_lower",
+                    "theta_error", "theta_bound", "edge_margin", "angle_margin", "state_ages", "cmd_lag",
+                    "edge_breach", "angle_breach", "lost", "stale_edges", "foreign_ctl", "poses")
 
 
 def _rigidity_eig(out: ControlOutput, controller: FormationController, tick: int) -> float | None:

@@ -294,6 +294,16 @@ def test_the_view_a_child_process_writes_is_the_one_written_in_process(tmp_path)
     assert child == here and sum(1 for m in read_view(tmp_path / "child.mcap") if m[0] == fx.SCENE_TOPIC) == 40
 
 
+def test_view_batches_go_by_marshal_and_by_pickle_for_what_marshal_cannot_write():
+    from fleet.log.viewfile import _pack, _unpack
+
+    plain = [(3, 1.5, "stop", {"robots": [1, 2], "margin": None})]
+    odd = [(3, 1.5, "stop", {"value": np.float64(0.25), "when": np.arange(2)})]
+    assert _pack(plain)[:1] == b"M" and _unpack(_pack(plain)) == plain
+    back = _unpack(_pack(odd))
+    assert _pack(odd)[:1] == b"P" and back[0][3]["value"] == 0.25 and back[0][3]["when"].tolist() == [0, 1]
+
+
 @pytest.mark.process
 def test_a_view_process_that_cannot_write_fails_the_run_with_its_reason(tmp_path):
     from fleet.log.viewfile import ViewFileProcess

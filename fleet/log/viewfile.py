@@ -12,8 +12,10 @@ and a ``fleet-view`` metadata record.
 from __future__ import annotations
 
 import json
+import marshal
 import multiprocessing
 import os
+import pickle
 from collections import Counter
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -136,6 +138,24 @@ class ViewFileSink:
 
 _COMMANDS, _SAMPLE, _TICK, _EVENT = range(4)
 _ENDED = "the view's process ended early"
+#: how a sample's message travels: none (its payload), as it is (a link batch's map), a named tuple's fields
+_RAW, _MAP, _STATE, _TRUTH = range(4)
+_TUPLES = {wire.State: _STATE, wire.Truth: _TRUTH}
+_TUPLE_TYPES = {_STATE: wire.State, _TRUTH: wire.Truth}
+_END = b"E"
+
+
+def _pack(batch: list) -> bytes:
+    """A batch of records as bytes: marshal, or pickle for a record marshal cannot write (an
+    event field of another type)."""
+    try:
+        return b"M" + marshal.dumps(batch)
+    except ValueError:
+        return b"P" + pickle.dumps(batch, pickle.HIGHEST_PROTOCOL)
+
+
+def _unpack(data: bytes) -> list:
+    return marshal.loads(data[1:]) if data[:1] == b"M" else pickle.loads(data[1:])
 
 
 class ViewFileProcess:
@@ -172,8 +192,8 @@ class ViewFileProcess:
     def __exit__(self, *exc: Any) -> None:
         failure = None
         try:
-            self._conn.send(self._batch)
-            self._conn.send(None)
+            self._conn.send_bytes(_pack(self._batch))
+            self._conn.send_bytes(_END)
             failure = self._conn.recv()[1]
         except (OSError, EOFError):
             failure = self._failure()
@@ -186,7 +206,7 @@ class ViewFileProcess:
     def _send(self) -> None:
         batch, self._batch = self._batch, []
         try:
-            self._conn.send(batch)
+            self._conn.send_bytes(_pack(batch))
         except OSError:  # the child stopped (it could not write the file): why, if it said
             raise OSError(f"{self.path}: {self._failure()}") from None
 
@@ -199,12 +219,25 @@ class ViewFileProcess:
         return _ENDED
 
     # the sink interface (fleet.run.loop.RunSink)
+    # records as tuples of plain values (the decoded wire messages as their fields): marshal
+    # writes a tick's batch in a third of pickle's time
     def commands(self, stamp: float, sent) -> None:
-        self._batch.append((_COMMANDS, [(rid, payload, command) for rid, payload, _, command in sent]))
+        self._batch.append((_COMMANDS, [(rid, payload if command is None else None,
+                                         None if command is None else tuple(command))
+                                        for rid, payload, _, command in sent]))
 
     def received(self, item: Received) -> None:
         message = item.message
-        self._batch.append((_SAMPLE, item.key, item.t, item.payload if message is None else None, message))
+        if message is None:
+            self._batch.append((_SAMPLE, item.key, item.t, item.payload, _RAW, None))
+        elif type(message) is dict:
+            self._batch.append((_SAMPLE, item.key, item.t, None, _MAP, message))
+        else:
+            form = _TUPLES.get(type(message))
+            if form is None:  # another decoded form: as it is (the batch then goes by pickle)
+                self._batch.append((_SAMPLE, item.key, item.t, None, _MAP, message))
+            else:
+                self._batch.append((_SAMPLE, item.key, item.t, None, form, tuple(message)))
 
     def estop(self, payload: bytes, t: float) -> None:
         pass
@@ -229,19 +262,20 @@ def _write_view(conn, view: FleetView, path: Path, metadata, config_text) -> Non
             sink = ViewFileSink(view, out)
             while True:
                 try:
-                    batch = conn.recv()
+                    data = conn.recv_bytes()
                 except EOFError:  # the parent is gone: finish what came
                     break
-                if batch is None:
+                if data == _END:
                     break
-                for record in batch:
+                for record in _unpack(data):
                     kind = record[0]
                     if kind == _SAMPLE:
-                        _, key, t, payload, message = record
+                        _, key, t, payload, form, fields = record
+                        message = fields if form <= _MAP else _TUPLE_TYPES[form](*fields)
                         view.received(key, as_logged(t), payload, message)
                     elif kind == _COMMANDS:
-                        for rid, payload, command in record[1]:
-                            view.command(rid, payload, command)
+                        for rid, payload, fields in record[1]:
+                            view.command(rid, payload, None if fields is None else wire.Command(*fields))
                     elif kind == _TICK:
                         sink.diagnostics(record[1])
                     else:

@@ -295,13 +295,14 @@ def test_the_view_a_child_process_writes_is_the_one_written_in_process(tmp_path)
 
 
 def test_view_batches_go_by_marshal_and_by_pickle_for_what_marshal_cannot_write():
+    from fractions import Fraction
+
     from fleet.log.viewfile import _pack, _unpack
 
-    plain = [(3, 1.5, "stop", {"robots": [1, 2], "margin": None})]
-    odd = [(3, 1.5, "stop", {"value": np.float64(0.25), "when": np.arange(2)})]
+    plain = [(3, {"t": 1.5, "event": "stop", "robots": [1, 2], "margin": None}), (0, [(1, b"\x80", None)])]
+    odd = [(3, {"t": 1.5, "event": "note", "value": Fraction(1, 4)})]
     assert _pack(plain)[:1] == b"M" and _unpack(_pack(plain)) == plain
-    back = _unpack(_pack(odd))
-    assert _pack(odd)[:1] == b"P" and back[0][3]["value"] == 0.25 and back[0][3]["when"].tolist() == [0, 1]
+    assert _pack(odd)[:1] == b"P" and _unpack(_pack(odd)) == odd
 
 
 @pytest.mark.process

@@ -130,7 +130,11 @@ class ViewFileSink:
         self.out.write(self.view.tick(record))
 
     def event(self, t: float, name: str, **fields: Any) -> None:
-        self.out.write(self.view.event(event_record(t, name, fields)))
+        self.event_record(event_record(t, name, fields))
+
+    def event_record(self, record: Mapping[str, Any]) -> None:
+        """An event as the log holds it (:func:`event_record`)."""
+        self.out.write(self.view.event(record))
 
     def flush_point(self) -> None:
         pass
@@ -146,8 +150,8 @@ _END = b"E"
 
 
 def _pack(batch: list) -> bytes:
-    """A batch of records as bytes: marshal, or pickle for a record marshal cannot write (an
-    event field of another type)."""
+    """A batch of records as bytes: marshal (the records hold plain values: numbers, strings,
+    bytes, lists, tuples, maps), or pickle for a batch with a value marshal cannot write."""
     try:
         return b"M" + marshal.dumps(batch)
     except ValueError:
@@ -247,7 +251,8 @@ class ViewFileProcess:
         self._send()
 
     def event(self, t: float, name: str, **fields: Any) -> None:
-        self._batch.append((_EVENT, t, name, fields))
+        # as the log holds it (JSON values): marshal would write an array field as its bytes
+        self._batch.append((_EVENT, event_record(t, name, fields)))
 
     def flush_point(self) -> None:
         pass
@@ -279,8 +284,7 @@ def _write_view(conn, view: FleetView, path: Path, metadata, config_text) -> Non
                     elif kind == _TICK:
                         sink.diagnostics(record[1])
                     else:
-                        _, t, name, fields = record
-                        sink.event(t, name, **fields)
+                        sink.event_record(record[1])
     except OSError as exc:
         failure = exc.strerror or str(exc)
     except Exception as exc:  # reported to the parent, which raises it

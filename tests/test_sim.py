@@ -112,6 +112,23 @@ def test_fleet_sim_writes_summary_and_figures(tmp_path):
 
 
 @pytest.mark.process
+def test_fleet_sim_figures_that_cannot_be_written_end_the_command_with_why(tmp_path, monkeypatch, capsys):
+    """The figures are drawn by a child process; one that fails makes fleet-sim exit 3 with the
+    reason, after the summary is written."""
+    from fleet.cli import sim
+    from fleet.log import figures
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(figures, "write_run_figures", full_disk)  # before the fork: the child has it
+    out = tmp_path / "run"
+    code = sim.main(["--config", "configs/lab.yaml", "--duration", "2", "--quiet", "--out", str(out)])
+    assert code == 3 and "figures: OSError: [Errno 28] No space left on device" in capsys.readouterr().err
+    assert (out / "summary.json").exists() and not (out / "trajectories.png").exists()
+
+
+@pytest.mark.process
 def test_fleet_sim_compares_laws_side_by_side(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "fleet.cli.sim", "--config", "configs/pentagon.yaml", "--duration", "2",

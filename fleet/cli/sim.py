@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -78,6 +79,104 @@ def simulate(config: FleetConfig, law: str, mode: str, duration: float | None,
     return run.summary(mode), run.trajectory
 
 
+class FigureWorker:
+    """fleet-sim's figures, drawn by a child process (forked: it has the configuration): it
+    imports matplotlib (0.6 s) while the runs go and draws each run's figures as they are handed
+    over; leaving the context waits for the last. Without fork (or ``enabled=False``: none) the
+    figures are drawn in this process.
+
+    Raises
+    ------
+    RuntimeFault
+        On leaving: a figure could not be drawn or written (why, from the child).
+    """
+
+    def __init__(self, config: FleetConfig, enabled: bool = True) -> None:
+        self.config = config
+        self.enabled = bool(enabled)
+        self._conn = self._proc = self._figures = None
+
+    def __enter__(self) -> FigureWorker:
+        if not self.enabled:
+            return self
+        if "fork" not in multiprocessing.get_all_start_methods():
+            from fleet.log import figures  # matplotlib: only when drawing
+
+            self._figures = figures
+            return self
+        ctx = multiprocessing.get_context("fork")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_draw_figures, args=(child, self.config), name="fleet-figures", daemon=True)
+        self._proc.start()
+        child.close()
+        return self
+
+    def run_figures(self, folder: Path, law: str, trajectory: Trajectory) -> None:
+        self._job(("run", folder, law, trajectory))
+
+    def comparison_figures(self, folder: Path, runs: dict[str, Trajectory]) -> None:
+        self._job(("compare", folder, runs))
+
+    def _job(self, job: tuple) -> None:
+        if self._figures is not None:
+            _draw(self._figures, self.config, job)
+        elif self._conn is not None:
+            try:
+                self._conn.send(job)
+            except OSError:
+                pass  # the child is gone: leaving the context says why
+
+    def __exit__(self, *exc) -> None:
+        if self._conn is None:
+            return
+        failure = None
+        try:
+            self._conn.send(None)
+            failure = self._conn.recv()
+        except (OSError, EOFError):
+            failure = "the figures' process ended early"
+        finally:
+            self._conn.close()
+            self._proc.join()
+        if failure is not None and exc[0] is None:
+            raise RuntimeFault(f"figures: {failure}")
+
+
+def _draw(figures, config: FleetConfig, job: tuple) -> None:
+    if job[0] == "run":
+        figures.write_run_figures(job[1], config.control, job[2], job[3])
+    else:
+        figures.write_comparison_figures(job[1], config.control, job[2])
+
+
+def _draw_figures(conn, config: FleetConfig) -> None:
+    """The child of :class:`FigureWorker`: jobs from ``conn`` until None; then the first failure
+    (None when every figure was written) back. After a failure it still reads the jobs, so the
+    parent never waits on a full pipe."""
+    failure = None
+    try:
+        from fleet.log import figures
+    except Exception as exc:
+        figures, failure = None, f"{type(exc).__name__}: {exc}"
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:
+            break
+        if job is None:
+            break
+        if failure is None:
+            try:
+                _draw(figures, config, job)
+            except Exception as exc:
+                failure = f"{type(exc).__name__}: {exc}"
+    try:
+        conn.send(failure)
+    except OSError:
+        pass
+    conn.close()
+
+
 def _write_json(path: Path, obj: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(json_ready(obj), indent=2) + "\n")
@@ -102,24 +201,21 @@ def _run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError("--out", f"cannot create the folder: {exc.strerror}", str(out)) from None
-    if not args.no_figures:
-        from fleet.log import figures  # matplotlib: 0.8 s of start-up, only when drawing
     runs: dict[str, Trajectory] = {}
     summaries = []
-    for law in laws:
-        folder = out if len(laws) == 1 else out / law
-        view = folder / VIEW_FILE if args.mode == "sampled" else None
-        summary, trajectory = simulate(config, law, args.mode, args.duration, view)
-        runs[law] = trajectory
-        summaries.append(summary)
-        _write_json(folder / "summary.json", summary)
-        if not args.no_figures:
-            figures.write_run_figures(folder, config.control, law, trajectory)
-        print(f"{PROG}: {config.name} {law} {args.mode}: {_verdict(summary)} -> {folder}", file=sys.stderr)
-    if len(laws) > 1:
-        _write_json(out / "summary.json", summaries[0])
-        if not args.no_figures:
-            figures.write_comparison_figures(out, config.control, runs)
+    with FigureWorker(config, enabled=not args.no_figures) as drawing:
+        for law in laws:
+            folder = out if len(laws) == 1 else out / law
+            view = folder / VIEW_FILE if args.mode == "sampled" else None
+            summary, trajectory = simulate(config, law, args.mode, args.duration, view)
+            runs[law] = trajectory
+            summaries.append(summary)
+            _write_json(folder / "summary.json", summary)
+            drawing.run_figures(folder, law, trajectory)
+            print(f"{PROG}: {config.name} {law} {args.mode}: {_verdict(summary)} -> {folder}", file=sys.stderr)
+        if len(laws) > 1:
+            _write_json(out / "summary.json", summaries[0])
+            drawing.comparison_figures(out, runs)
     if not args.quiet:
         print(json.dumps(json_ready(summaries[0] if len(laws) == 1 else {"runs": summaries}), indent=2))
     return 0

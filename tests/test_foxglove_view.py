@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -314,6 +315,36 @@ def test_a_view_process_that_cannot_write_fails_the_run_with_its_reason(tmp_path
     with pytest.raises(OSError, match="run.mcap: File exists"):  # its folder is a file
         with ViewFileProcess(fx.FleetView.from_config(config), tmp_path / "file" / "run.mcap") as sink:
             run_virtual(config, duration_s=20.0, sink=sink)
+
+
+@pytest.mark.process
+def test_an_interrupted_fleet_sim_leaves_a_whole_view_file(tmp_path):
+    """Ctrl-C reaches the whole process group; the view's child leaves it to fleet-sim, which
+    ends the run and has the child finish the file: one line, exit 130, a complete MCAP."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from fleet.log.mcapscan import scan_mcap
+
+    out = tmp_path / "sim"
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli.sim", "--config", str(repo / "configs" / "grid100.yaml"),
+                             "--mode", "sampled", "--no-figures", "--quiet", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    view = out / sim_cli.VIEW_FILE
+    deadline = time.monotonic() + 60
+    while (not view.exists() or view.stat().st_size < 200_000) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)  # until the run is well under way
+    assert proc.poll() is None, proc.stderr.read()
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: parent and children
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "fleet-sim: error: interrupted"
+    assert "Traceback" not in err  # one line: no child of it died of the signal
+    counted = type("Count", (), {n: (lambda self, *a: None) for n in
+                                 ("header", "schema", "channel", "message", "attachment", "metadata_record")})()
+    assert scan_mcap(view, counted).complete
 
 
 @pytest.mark.process

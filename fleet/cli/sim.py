@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -153,6 +154,7 @@ def _draw_figures(conn, config: FleetConfig) -> None:
     """The child of :class:`FigureWorker`: jobs from ``conn`` until None; then the first failure
     (None when every figure was written) back. After a failure it still reads the jobs, so the
     parent never waits on a full pipe."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's, which then lets this end
     failure = None
     try:
         from fleet.log import figures

@@ -16,6 +16,7 @@ import marshal
 import multiprocessing
 import os
 import pickle
+import signal
 from collections import Counter
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -261,6 +262,7 @@ class ViewFileProcess:
 def _write_view(conn, view: FleetView, path: Path, metadata, config_text) -> None:
     """The child of :class:`ViewFileProcess`: batches from ``conn`` into a view file, until None
     (or the parent's end); then ``(status, failure)`` back, failure None when the file is whole."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it ends the run, then this file
     failure = None
     try:
         with ViewFile(path, metadata, config_text) as out:

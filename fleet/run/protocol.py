@@ -210,44 +210,34 @@ def diagnostics_record(*, t: float, t_run: float, tick: int, lateness_s: float, 
     ppc = controller.setup.ppc
     beta = ppc.beta(t_run)
     bounds = controller.bounds
-    if view:
-        return {
-            "t": t, "t_run": t_run, "tick": tick, "lateness_s": lateness_s, "missed": missed,
-            "distance_errors": finite_list(law.distance_errors),
-            "alpha_upper": finite_list(bounds.alpha_upper(beta)),
-            "alpha_lower": finite_list(bounds.alpha_lower(beta)),
-            "theta_error": finite_list(law.theta_error),
-            "theta_bound": (finite_list(ppc.theta_max * ppc.beta_theta(t_run)) if controller.law.heading_envelope
-                            else [None] * len(law.theta_error)),
-            "edge_margin": finite_list(edge_margin), "angle_margin": finite_list(angle_margin),
-            "state_ages": finite_list(state_ages), "cmd_lag": [int(x) for x in cmd_lag],
-            "edge_breach": np.asarray(edge_breach, bool).tolist(),
-            "angle_breach": np.asarray(angle_breach, bool).tolist(),
-            "lost": list(lost), "stale_edges": list(stale_edges),
-            "foreign_ctl": {str(rid): ctl for rid, ctl in (foreign_ctl or {}).items()},
-            **_poses(out),
-        }
-    return {
-        "t": t, "t_run": t_run, "tick": tick, "lateness_s": lateness_s, "missed": missed, "compute_s": compute_s,
+    record = {
+        "t": t, "t_run": t_run, "tick": tick, "lateness_s": lateness_s, "missed": missed,
         "distance_errors": finite_list(law.distance_errors),
         "alpha_upper": finite_list(bounds.alpha_upper(beta)),
         "alpha_lower": finite_list(bounds.alpha_lower(beta)),
-        "z": finite_list(law.z), "sigma": finite_list(law.sigma),
         "theta_error": finite_list(law.theta_error),
         "theta_bound": (finite_list(ppc.theta_max * ppc.beta_theta(t_run)) if controller.law.heading_envelope
                         else [None] * len(law.theta_error)),
         "edge_margin": finite_list(edge_margin), "angle_margin": finite_list(angle_margin),
         "state_ages": finite_list(state_ages), "cmd_lag": [int(x) for x in cmd_lag],
-        "v": finite_list(out.v), "w": finite_list(out.w),
-        "saturated": np.asarray(out.saturated, bool).tolist(),
         "edge_breach": np.asarray(edge_breach, bool).tolist(),
         "angle_breach": np.asarray(angle_breach, bool).tolist(),
-        "lost": list(lost), "stale_edges": list(stale_edges), "rigidity_eig": _rigidity_eig(out, controller, tick),
+        "lost": list(lost), "stale_edges": list(stale_edges),
+        "foreign_ctl": {str(rid): ctl for rid, ctl in (foreign_ctl or {}).items()},
+        **_poses(out),
+    }
+    if view:
+        return record
+    record.update({
+        "compute_s": compute_s, "z": finite_list(law.z), "sigma": finite_list(law.sigma),
+        "v": finite_list(out.v), "w": finite_list(out.w),
+        "saturated": np.asarray(out.saturated, bool).tolist(),
+        "rigidity_eig": _rigidity_eig(out, controller, tick),
         "not_following": ([] if not_following is None or not not_following.any() else
                           [controller.setup.robot_ids[k] for k in np.flatnonzero(not_following).tolist()]),
-        "foreign_ctl": {str(rid): ctl for rid, ctl in (foreign_ctl or {}).items()},
-        **_layers(out), **_poses(out),
-    }
+        **_layers(out),
+    })
+    return record
 
 
 #: The diagnostics fields the Foxglove view reads (``diagnostics_record(view=True)``).

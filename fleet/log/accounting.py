@@ -41,12 +41,10 @@ _STATE_LOST = 2
 def _mark(flags: bytearray, seq: int, bit: int) -> int:
     """Set ``bit`` of ``flags[seq]`` (growing the array); the flags it had before (-1 for a
     negative seq, which is not marked)."""
-    if seq >= len(flags):
-        if seq < 0:
-            return -1
-        flags.extend(bytes(max(seq + 1 - len(flags), len(flags) + 1024)))
-    elif seq < 0:
+    if seq < 0:
         return -1
+    if seq >= len(flags):
+        flags.extend(bytes(max(seq + 1 - len(flags), len(flags) + 1024)))
     old = flags[seq]
     flags[seq] = old | bit
     return old

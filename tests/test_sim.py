@@ -124,7 +124,7 @@ def test_fleet_sim_figures_that_cannot_be_written_end_the_command_with_why(tmp_p
     monkeypatch.setattr(figures, "write_run_figures", full_disk)  # before the fork: the child has it
     out = tmp_path / "run"
     code = sim.main(["--config", "configs/lab.yaml", "--duration", "2", "--quiet", "--out", str(out)])
-    assert code == 3 and "figures: OSError: [Errno 28] No space left on device" in capsys.readouterr().err
+    assert code == 3 and "figures: No space left on device" in capsys.readouterr().err
     assert (out / "summary.json").exists() and not (out / "trajectories.png").exists()
 
 

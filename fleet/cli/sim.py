@@ -16,9 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import signal
+import pickle
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from fleet.cli.common import OneLineParser, parse_list, positive_float, run_command
@@ -28,6 +28,7 @@ from fleet.log.foxglove import FleetView
 from fleet.log.summary import Trajectory, json_ready, summarize
 from fleet.log.viewfile import ViewFileProcess
 from fleet.run.virtual import run_virtual
+from fleet.worker import Worker
 
 PROG = "fleet-sim"
 #: The Foxglove view of a sampled run, in its output folder.
@@ -81,10 +82,10 @@ def simulate(config: FleetConfig, law: str, mode: str, duration: float | None,
 
 
 class FigureWorker:
-    """fleet-sim's figures, drawn by a child process (forked: it has the configuration): it
-    imports matplotlib (0.6 s) while the runs go and draws each run's figures as they are handed
-    over; leaving the context waits for the last. Without fork (or ``enabled=False``: none) the
-    figures are drawn in this process.
+    """fleet-sim's figures, drawn by a forked child (:class:`fleet.worker.Worker`: it has the
+    configuration): it imports matplotlib (0.6 s) while the runs go and draws each run's figures
+    as they are handed over; leaving the context waits for the last. Without fork (or
+    ``enabled=False``: none) the figures are drawn in this process.
 
     Raises
     ------
@@ -95,21 +96,18 @@ class FigureWorker:
     def __init__(self, config: FleetConfig, enabled: bool = True) -> None:
         self.config = config
         self.enabled = bool(enabled)
-        self._conn = self._proc = self._figures = None
+        self._worker: Worker | None = None
+        self._figures = None
 
     def __enter__(self) -> FigureWorker:
         if not self.enabled:
             return self
-        if "fork" not in multiprocessing.get_all_start_methods():
+        if "fork" in multiprocessing.get_all_start_methods():
+            self._worker = Worker(_draw_figures, (self.config,), "fleet-figures")
+        else:
             from fleet.log import figures  # matplotlib: only when drawing
 
             self._figures = figures
-            return self
-        ctx = multiprocessing.get_context("fork")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_draw_figures, args=(child, self.config), name="fleet-figures", daemon=True)
-        self._proc.start()
-        child.close()
         return self
 
     def run_figures(self, folder: Path, law: str, trajectory: Trajectory) -> None:
@@ -121,24 +119,16 @@ class FigureWorker:
     def _job(self, job: tuple) -> None:
         if self._figures is not None:
             _draw(self._figures, self.config, job)
-        elif self._conn is not None:
+        elif self._worker is not None:
             try:
-                self._conn.send(job)
+                self._worker.send(pickle.dumps(job, pickle.HIGHEST_PROTOCOL))
             except OSError:
-                pass  # the child is gone: leaving the context says why
+                pass  # the child stopped: leaving the context says why
 
     def __exit__(self, *exc) -> None:
-        if self._conn is None:
+        if self._worker is None:
             return
-        failure = None
-        try:
-            self._conn.send(None)
-            failure = self._conn.recv()
-        except (OSError, EOFError):
-            failure = "the figures' process ended early"
-        finally:
-            self._conn.close()
-            self._proc.join()
+        failure = self._worker.close()
         if failure is not None and exc[0] is None:
             raise RuntimeFault(f"figures: {failure}")
 
@@ -150,33 +140,12 @@ def _draw(figures, config: FleetConfig, job: tuple) -> None:
         figures.write_comparison_figures(job[1], config.control, job[2])
 
 
-def _draw_figures(conn, config: FleetConfig) -> None:
-    """The child of :class:`FigureWorker`: jobs from ``conn`` until None; then the first failure
-    (None when every figure was written) back. After a failure it still reads the jobs, so the
-    parent never waits on a full pipe."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's, which then lets this end
-    failure = None
-    try:
-        from fleet.log import figures
-    except Exception as exc:
-        figures, failure = None, f"{type(exc).__name__}: {exc}"
-    while True:
-        try:
-            job = conn.recv()
-        except EOFError:
-            break
-        if job is None:
-            break
-        if failure is None:
-            try:
-                _draw(figures, config, job)
-            except Exception as exc:
-                failure = f"{type(exc).__name__}: {exc}"
-    try:
-        conn.send(failure)
-    except OSError:
-        pass
-    conn.close()
+def _draw_figures(jobs: Iterable[bytes], config: FleetConfig) -> None:
+    """The child of :class:`FigureWorker`: matplotlib first, then each job as it comes."""
+    from fleet.log import figures
+
+    for job in jobs:
+        _draw(figures, config, pickle.loads(job))
 
 
 def _write_json(path: Path, obj: dict) -> None:

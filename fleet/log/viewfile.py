@@ -16,7 +16,6 @@ import marshal
 import multiprocessing
 import os
 import pickle
-import signal
 from collections import Counter
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -38,6 +37,7 @@ from fleet.log.recorder import encode_json
 from fleet.log.summary import json_ready
 from fleet.net import wire
 from fleet.net.samples import Received
+from fleet.worker import Worker
 
 __all__ = ["VIEW_METADATA", "ViewFile", "ViewFileSink", "ViewFileProcess", "feed_view", "export_foxglove_mcap",
            "event_record"]
@@ -142,12 +142,10 @@ class ViewFileSink:
 
 
 _COMMANDS, _SAMPLE, _TICK, _EVENT = range(4)
-_ENDED = "the view's process ended early"
 #: how a sample's message travels: none (its payload), as it is (a link batch's map), a named tuple's fields
 _RAW, _MAP, _STATE, _TRUTH = range(4)
 _TUPLES = {wire.State: _STATE, wire.Truth: _TRUTH}
 _TUPLE_TYPES = {_STATE: wire.State, _TRUTH: wire.Truth}
-_END = b"E"
 
 
 def _pack(batch: list) -> bytes:
@@ -164,11 +162,10 @@ def _unpack(data: bytes) -> list:
 
 
 class ViewFileProcess:
-    """A run sink writing the view of a run in a child process: the loop's records go there a
-    tick at a time (through a pipe, which holds the loop back when the child falls behind), and
-    the child feeds them, in the loop's order, to a :class:`ViewFileSink` on its own
-    :class:`ViewFile` -- the same builders and file, on the machine's other core (a 100-robot
-    view takes as long to build as the virtual run it shows).
+    """A run sink writing the view of a run in a child process (:class:`fleet.worker.Worker`):
+    the loop's records go there a tick at a time, and the child feeds them, in the loop's order,
+    to a :class:`ViewFileSink` on its own :class:`ViewFile` -- the same builders and file, on the
+    machine's other core (a 100-robot view takes as long to build as the virtual run it shows).
 
     A context manager: leaving it, the child finishes the file (also after an error of the run);
     a child that cannot write the file raises OSError, as :class:`ViewFile` would in process.
@@ -181,47 +178,29 @@ class ViewFileProcess:
         self.metadata = metadata
         self.config_text = config_text
         self._batch: list[tuple] = []
-        self._conn = None
-        self._proc = None
+        self._worker: Worker | None = None
 
     def __enter__(self) -> ViewFileProcess:
-        methods = multiprocessing.get_all_start_methods()
-        ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")  # fork: nothing to import again
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_write_view, name="fleet-view",
-                                 args=(child, self.view, self.path, self.metadata, self.config_text), daemon=True)
-        self._proc.start()
-        child.close()
+        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        self._worker = Worker(_write_view, (self.view, self.path, self.metadata, self.config_text), "fleet-view",
+                              method)
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        failure = None
         try:
-            self._conn.send_bytes(_pack(self._batch))
-            self._conn.send_bytes(_END)
-            failure = self._conn.recv()[1]
-        except (OSError, EOFError):
-            failure = self._failure()
-        finally:
-            self._conn.close()
-            self._proc.join()
+            self._worker.send(_pack(self._batch))
+        except OSError:
+            pass  # the child stopped: close says why
+        failure = self._worker.close()
         if failure is not None and exc[0] is None:
             raise OSError(f"{self.path}: {failure}")
 
     def _send(self) -> None:
         batch, self._batch = self._batch, []
         try:
-            self._conn.send_bytes(_pack(batch))
-        except OSError:  # the child stopped (it could not write the file): why, if it said
-            raise OSError(f"{self.path}: {self._failure()}") from None
-
-    def _failure(self) -> str:
-        try:
-            if self._conn.poll(5.0):
-                return self._conn.recv()[1] or _ENDED
-        except (OSError, EOFError):
-            pass
-        return _ENDED
+            self._worker.send(_pack(batch))
+        except OSError:  # the child stopped (it could not write the file): why
+            raise OSError(f"{self.path}: {self._worker.failure()}") from None
 
     # the sink interface (fleet.run.loop.RunSink)
     # records as tuples of plain values (the decoded wire messages as their fields): marshal
@@ -235,14 +214,12 @@ class ViewFileProcess:
         message = item.message
         if message is None:
             self._batch.append((_SAMPLE, item.key, item.t, item.payload, _RAW, None))
-        elif type(message) is dict:
+            return
+        form = _TUPLES.get(type(message))
+        if form is None:  # a link batch's map (or another form, which then goes by pickle)
             self._batch.append((_SAMPLE, item.key, item.t, None, _MAP, message))
         else:
-            form = _TUPLES.get(type(message))
-            if form is None:  # another decoded form: as it is (the batch then goes by pickle)
-                self._batch.append((_SAMPLE, item.key, item.t, None, _MAP, message))
-            else:
-                self._batch.append((_SAMPLE, item.key, item.t, None, form, tuple(message)))
+            self._batch.append((_SAMPLE, item.key, item.t, None, form, tuple(message)))
 
     def estop(self, payload: bytes, t: float) -> None:
         pass
@@ -259,43 +236,24 @@ class ViewFileProcess:
         pass
 
 
-def _write_view(conn, view: FleetView, path: Path, metadata, config_text) -> None:
-    """The child of :class:`ViewFileProcess`: batches from ``conn`` into a view file, until None
-    (or the parent's end); then ``(status, failure)`` back, failure None when the file is whole."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it ends the run, then this file
-    failure = None
-    try:
-        with ViewFile(path, metadata, config_text) as out:
-            sink = ViewFileSink(view, out)
-            while True:
-                try:
-                    data = conn.recv_bytes()
-                except EOFError:  # the parent is gone: finish what came
-                    break
-                if data == _END:
-                    break
-                for record in _unpack(data):
-                    kind = record[0]
-                    if kind == _SAMPLE:
-                        _, key, t, payload, form, fields = record
-                        message = fields if form <= _MAP else _TUPLE_TYPES[form](*fields)
-                        view.received(key, as_logged(t), payload, message)
-                    elif kind == _COMMANDS:
-                        for rid, payload, fields in record[1]:
-                            view.command(rid, payload, None if fields is None else wire.Command(*fields))
-                    elif kind == _TICK:
-                        sink.diagnostics(record[1])
-                    else:
-                        sink.event_record(record[1])
-    except OSError as exc:
-        failure = exc.strerror or str(exc)
-    except Exception as exc:  # reported to the parent, which raises it
-        failure = f"{type(exc).__name__}: {exc}"
-    try:
-        conn.send(("done", failure))
-    except OSError:
-        pass
-    conn.close()
+def _write_view(messages: Iterable[bytes], view: FleetView, path: Path, metadata, config_text) -> None:
+    """The child of :class:`ViewFileProcess`: the batches into a view file."""
+    with ViewFile(path, metadata, config_text) as out:
+        sink = ViewFileSink(view, out)
+        for data in messages:
+            for record in _unpack(data):
+                kind = record[0]
+                if kind == _SAMPLE:
+                    _, key, t, payload, form, fields = record
+                    message = fields if form <= _MAP else _TUPLE_TYPES[form](*fields)
+                    view.received(key, as_logged(t), payload, message)
+                elif kind == _COMMANDS:
+                    for rid, payload, fields in record[1]:
+                        view.command(rid, payload, None if fields is None else wire.Command(*fields))
+                elif kind == _TICK:
+                    sink.diagnostics(record[1])
+                else:
+                    sink.event_record(record[1])
 
 
 def feed_view(view: FleetView, messages: Iterable) -> Iterable[ViewMessage]:

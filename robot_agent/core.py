@@ -447,7 +447,7 @@ class AgentCore:
         if outcome == "foreign":
             self._note(k, {"t": td, "event": outcome, "seq": cmd.seq, "ctl": cmd.ctl})
             return
-        if outcome == "executed":
+        if outcome in ROUTINE_EVENTS:
             events.append({"t": td, "event": outcome, "seq": cmd.seq})
         else:
             self._note(k, {"t": td, "event": outcome, "seq": cmd.seq})

@@ -243,6 +243,25 @@ def test_large_formations_evaluate_rigidity_on_a_time_lattice_whatever_the_block
         assert reducer.result(config.name, "sampled", 0.0) == want
 
 
+
+@pytest.mark.process
+def test_a_large_formation_imports_its_eigensolver_with_the_formation_not_in_the_loop():
+    """The sparse eigensolver's import (0.2 s) made the first ticks of a 100-robot run late; it
+    happens when the formation is built (the positive case: after the first eigenvalue, it is
+    there either way)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import numpy as np; from fleet.config import load_config; "
+            "from fleet.control.rigidity import RigidityGram; "
+            f"c = load_config({str(REPO / 'configs' / 'grid100.yaml')!r}); "
+            "g = RigidityGram(c.n, c.formation.edges); "
+            "before = 'scipy.sparse.linalg' in sys.modules; "
+            "g.min_eigenvalue(c.initial_poses()[None, :, :2]); "
+            "print(before, 'scipy.sparse.linalg' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    assert out.stdout.split() == ["True", "True"]
+
 def test_every_tick_carries_the_rigidity_of_the_poses_the_law_ran_on(lab):
     records = []
     run_virtual(lab, duration_s=2.0, on_tick=lambda rec: records.append(rec.diagnostics()))

@@ -312,7 +312,10 @@ class RigidityGram:
             incidence[np.arange(n_edges), self.edges[:, 1]] = -1.0
             self._sign_matrix = incidence @ incidence.T
         else:
+            # imported here, with the formation, not at the first eigenvalue: that import (0.2 s)
+            # fell inside the first ticks of a run and made them late
             import scipy.sparse as sparse
+            import scipy.sparse.linalg  # noqa: F401
 
             rows = np.repeat(np.arange(n_edges), 2)
             incidence = sparse.csr_matrix((np.tile([1.0, -1.0], n_edges), (rows, self.edges.reshape(-1))),

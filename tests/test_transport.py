@@ -245,6 +245,62 @@ def test_channel_queue_drains_every_subscriber_in_order():
             a.undeclare(ke)
 
 
+
+class _FakeFifo:
+    """A subscriber's FIFO channel: ``try_recv`` hands out what was put, then None."""
+
+    class _Sample:
+        def __init__(self, key: str, payload: bytes) -> None:
+            self.key_expr = key
+            self.payload = self
+
+        def to_bytes(self) -> bytes:
+            return self._bytes
+
+    def __init__(self, key: str, n: int) -> None:
+        self.samples = []
+        for k in range(n):
+            sample = self._Sample(key, str(k).encode())
+            sample._bytes = str(k).encode()
+            self.samples.append(sample)
+        self.samples.reverse()
+
+    def try_recv(self):
+        return self.samples.pop() if self.samples else None
+
+
+class _FakeSession:
+    def __init__(self, backlog: dict[str, int]) -> None:
+        self.backlog = backlog
+
+    def declare_subscriber(self, key, handler):
+        return _FakeFifo(key, self.backlog[key])
+
+
+def test_channel_queue_drains_every_channel_of_a_backlog_in_turn():
+    """A backlog of states bigger than a slice does not starve the other channels (a full
+    channel holds Zenoh back, and then no state comes in either): every slice holds its share
+    of each channel that has samples; an empty channel leaves its room to the others."""
+    session = _FakeSession({"state": 5000, "truth": 5000, "link": 40})
+    q = ChannelQueue(WallClock(), batch=256)
+    for leaf in ("state", "truth", "link"):
+        q.subscribe(session, leaf, leaf)
+    slices = [q.drain() for _ in range(6)]
+    for chunk in slices:
+        tags = [item.tag for item in chunk]
+        assert len(chunk) == 256
+        assert tags.count("state") >= 85 and tags.count("truth") >= 85
+    assert sum(item.tag == "link" for chunk in slices for item in chunk) == 40  # all out in the first slices
+    # per channel, in order
+    states = [item.payload for chunk in slices for item in chunk if item.tag == "state"]
+    assert states == [str(k).encode() for k in range(len(states))]
+    # once the link channel is empty, states and truths share whole slices
+    later = q.drain()
+    assert len(later) == 256 and {item.tag for item in later} == {"state", "truth"}
+    while len(q.drain()) == 256:
+        pass
+    assert len(q) == 0
+
 def test_sample_queue_loses_no_wake_up_between_threads():
     """A producer thread against a consumer that waits whenever the queue looks empty: every
     sample arrives, in order, and a full queue counts what it drops instead of blocking."""

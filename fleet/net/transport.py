@@ -243,6 +243,7 @@ class ChannelQueue:
         self.poll_s = float(poll_s)
         self._channels: list[tuple[str, Any]] = []
         self._items: Any = collections.deque()
+        self._turn = 0  # which channel a pull starts with (they take turns)
         self.dropped = 0  # a FIFO channel never drops: a full one holds Zenoh's sender back
 
     def subscribe(self, session: zenoh.Session, key: str, tag: str) -> Any:
@@ -259,17 +260,34 @@ class ChannelQueue:
 
     def _pull(self) -> None:
         """Move samples from the channels to the local queue until it holds ``batch`` of them
-        (so a backlog is handled in slices and the loop's schedule is looked at between them)."""
+        (so a backlog is handled in slices and the loop's schedule is looked at between them).
+
+        Every channel gets its share of a slice first, then the room left goes to the channels
+        that still hold samples, starting from a different one at each pull. Filled channel by
+        channel, a backlog of states took every slice: the truth and link channels were not
+        drained for seconds, filled up, and a full channel holds Zenoh back -- no state came in
+        from any robot (a 1,000-robot run on a loaded machine stopped, every state a second
+        old)."""
         items = self._items
         room = self.batch - len(items)
-        if room <= 0 or not self._channels:
+        channels = self._channels
+        if room <= 0 or not channels:
             return
         t = self._clock.now()
-        for tag, sub in self._channels:
-            recv = sub.try_recv
-            while room > 0 and (sample := recv()) is not None:
-                items.append(Received(tag, str(sample.key_expr), t, sample.payload.to_bytes()))
-                room -= 1
+        start = self._turn % len(channels)
+        self._turn += 1
+        order = channels[start:] + channels[:start]
+        share = max(1, room // len(order))
+        for quota in (share, room):  # the shares, then what is left, in the same order
+            for tag, sub in order:
+                recv = sub.try_recv
+                take = min(quota, room)
+                while take > 0 and (sample := recv()) is not None:
+                    items.append(Received(tag, str(sample.key_expr), t, sample.payload.to_bytes()))
+                    take -= 1
+                    room -= 1
+            if room <= 0:
+                return
 
     def get(self, timeout: float | None) -> Received | None:
         """The next sample, polling at most ``timeout`` seconds (``None``: forever); None if none."""

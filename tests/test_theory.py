@@ -244,6 +244,23 @@ def test_large_formations_evaluate_rigidity_on_a_time_lattice_whatever_the_block
 
 
 
+
+def test_gram_eigenvalue_of_a_300_robot_grid_is_the_dense_one():
+    """The sparse solve with few Lanczos vectors (ARPACK_NCV) on a larger, softer formation
+    (597 edges, lambda_min around 4e-5) against eigvalsh(R R^T)."""
+    from fleet.control.generate import triangulated_grid
+
+    shape = triangulated_grid(300, 1.5)
+    positions = np.asarray(shape.positions, float)
+    edges = np.asarray(shape.edges)
+    gram = RigidityGram(len(positions), edges)
+    assert not gram.dense
+    rng = np.random.default_rng(11)
+    configs = positions[None] + rng.normal(scale=0.05, size=(3, *positions.shape))
+    got = gram.min_eigenvalue(configs)
+    want = [_rrt_min(p, edges) for p in configs]
+    assert_allclose(got, want, rtol=1e-8)
+
 @pytest.mark.process
 def test_a_large_formation_imports_its_eigensolver_with_the_formation_not_in_the_loop():
     """The sparse eigensolver's import (0.2 s) made the first ticks of a 100-robot run late; it

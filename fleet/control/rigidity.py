@@ -281,6 +281,10 @@ def check_formation(
 #: dense LAPACK routine (a 197 x 197 dense eigensolve takes 40 ms when OpenBLAS threads
 #: compete for a loaded 2-core machine, against 1.7 ms on one thread).
 DENSE_EIG_MAX_EDGES = 64
+#: Lanczos vectors of the sparse solve: ARPACK's default for one eigenvalue is 20; 6 take a third
+#: less time (1.96 against 2.90 ms at 197 edges, 13.3 against 19.3 ms at 1997) to the same
+#: eigenvalue (within 1e-14 of the dense solve's at 197 edges)
+ARPACK_NCV = 6
 
 
 class RigidityGram:
@@ -365,7 +369,8 @@ class RigidityGram:
         vals = self._signs * np.einsum("kc,kc->k", p[self._rows], p[self._cols])
         gram = sparse.csc_matrix((vals, (self._rows, self._cols)), shape=(self.n_edges, self.n_edges))
         try:
-            w = sparse_linalg.eigsh(gram, k=1, sigma=0.0, which="LM", v0=self._v0, return_eigenvectors=False)
+            w = sparse_linalg.eigsh(gram, k=1, sigma=0.0, which="LM", v0=self._v0, ncv=ARPACK_NCV,
+                                    return_eigenvectors=False)
             return float(w[0])
         except (RuntimeError, sparse_linalg.ArpackError):  # singular (exactly flat) or no convergence
             return float(np.linalg.eigvalsh(gram.toarray())[0])

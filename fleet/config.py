@@ -60,6 +60,10 @@ AGENT_LOSS_POLICIES = ("stop", "continue")
 #: ``runtime.on_breach`` (:class:`fleet.run.protocol.BreachPolicy`); unset, each command has its
 #: default: ``stop`` for fleet-controller, ``continue`` for fleet-sim and fleet-stress.
 BREACH_POLICIES = ("stop", "hold", "continue")
+#: ``runtime.nice`` when unset: the control loop and the agents it spawns ahead of other work on
+#: the machine (two busy processes beside a 100-robot compensated run made it miss ticks); a
+#: process without the privilege to lower its niceness runs at the one it has.
+DEFAULT_NICE = -5
 _ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
@@ -131,6 +135,8 @@ class RuntimeConfig:
     stop_timeout_s : longest wait at the end of a run for every robot to report it stopped [s].
     claim_window_s : how long the controller claims the fleet before it spawns agents or drives
         [s] (:mod:`fleet.run.claim`: long enough for a claim token to reach every session).
+    nice : the scheduling niceness ``fleet-controller`` runs at, and the agents it spawns inherit
+        (-20..19; default :data:`DEFAULT_NICE`); None leaves the inherited one.
     """
 
     listen: tuple[str, ...] = ()
@@ -140,6 +146,7 @@ class RuntimeConfig:
     on_breach: str | None = None
     stop_timeout_s: float = 3.0
     claim_window_s: float = 0.5
+    nice: int | None = DEFAULT_NICE
 
     def breach_policy(self, default: str) -> str:
         """``on_breach``, or ``default`` (the command's) when the configuration leaves it unset."""
@@ -555,7 +562,7 @@ def _check_reference_finite(reference: Reference, duration: float) -> None:
 def _runtime(value: Any) -> RuntimeConfig:
     value = _mapping(value if value is not None else {}, "runtime")
     check_keys(value, ("listen", "startup_timeout_s", "on_agent_loss", "max_state_age_s", "on_breach",
-                       "stop_timeout_s", "claim_window_s"), "runtime")
+                       "stop_timeout_s", "claim_window_s", "nice"), "runtime")
     listen = value.get("listen", [])
     if isinstance(listen, str):
         listen = [listen]
@@ -571,7 +578,10 @@ def _runtime(value: Any) -> RuntimeConfig:
         raise ConfigError("runtime.on_breach", f"expected one of {', '.join(BREACH_POLICIES)}", on_breach)
     stop_timeout = _number(value.get("stop_timeout_s", 3.0), "runtime.stop_timeout_s", positive=True)
     claim_window = _number(value.get("claim_window_s", 0.5), "runtime.claim_window_s", positive=True)
-    return RuntimeConfig(tuple(listen), timeout, policy, max_age, on_breach, stop_timeout, claim_window)
+    nice = value.get("nice", DEFAULT_NICE)
+    if nice is not None and (isinstance(nice, bool) or not isinstance(nice, int) or not -20 <= nice <= 19):
+        raise ConfigError("runtime.nice", "expected an integer niceness from -20 to 19, or null", nice)
+    return RuntimeConfig(tuple(listen), timeout, policy, max_age, on_breach, stop_timeout, claim_window, nice)
 
 
 def _check_assumption_1(robots, formation: FormationSpec, ppc: PPCParams) -> None:

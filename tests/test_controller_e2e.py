@@ -31,13 +31,13 @@ from conftest import (
 from mcap.reader import make_reader
 
 from fleet.cli.controller import main
-from fleet.config import load_config
+from fleet.config import DEFAULT_NICE, load_config
 from fleet.log.layout import DIAGNOSTICS_TOPIC, EVENTS_TOPIC, SUMMARY_ATTACHMENT, resolve_log_path, summary_path_for
 from fleet.log.reader import summary_from_log
 from fleet.log.recorder import read_messages
 from fleet.net import wire
 from fleet.run.protocol import STOP_ROUNDS, TickSchedule
-from fleet.run.realtime import agent_endpoint
+from fleet.run.realtime import agent_endpoint, set_niceness
 
 RATE = 10.0
 UP_TIMEOUT_S = 20.0  # cold interpreters import numpy, scipy and zenoh
@@ -177,6 +177,9 @@ def test_lab_run_perfect_link(tmp_path, controller):
     log = read_messages(ctl.log)
     assert not log.truncated
     assert log.metadata["fleet"]["mode"] == "realtime"
+    # runtime.nice (default -5) where the controller may lower its niceness, else the inherited one
+    inherited = os.getpriority(os.PRIO_PROCESS, 0)
+    assert log.metadata["fleet"]["nice"] == str(DEFAULT_NICE if os.geteuid() == 0 else inherited)  # a string map
     start, stop = event(log, "start"), event(log, "stop")
     t0, t_end = start["t0"], stop["t_end"]
     assert stop["reason"] == "completed" and t_end - t0 == pytest.approx(3.0, abs=1e-6)
@@ -493,3 +496,39 @@ def test_log_paths_and_agent_endpoint(tmp_path):
     assert agent_endpoint("tcp/0.0.0.0:7447") == "tcp/127.0.0.1:7447"
     assert agent_endpoint("tcp/192.168.1.10:7447#iface=wlan0") == "tcp/192.168.1.10:7447"
     assert agent_endpoint("tcp/[::]:7447") == "tcp/[::1]:7447"
+
+
+# --------------------------------------------------------------------------- scheduling priority
+
+
+def test_a_refused_niceness_leaves_the_run_at_its_own_with_one_line(monkeypatch):
+    """Without the privilege to lower its niceness the controller runs on at the one it has and
+    says why in one line; None (runtime.nice: null) and the current value change nothing."""
+    current = os.getpriority(os.PRIO_PROCESS, 0)
+    calls = []
+
+    def refuse(which, who, value):
+        calls.append(value)
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "setpriority", refuse)
+    nice, line = set_niceness(current - 3)
+    assert nice == current and calls == [current - 3]
+    assert line == (f"runtime.nice = {current - 3} not applied (Operation not permitted; lowering it needs root "
+                    f"or CAP_SYS_NICE): running at nice {current}")
+    assert set_niceness(None) == (current, None) and set_niceness(current) == (current, None)
+    assert calls == [current - 3]
+
+
+@pytest.mark.process
+def test_the_niceness_is_set_before_the_agents_start_and_they_inherit_it():
+    """A process that sets runtime.nice (here one step up: always permitted) runs at it, and a
+    process it starts afterwards -- a spawned agent -- does too."""
+    code = ("import os, subprocess, sys; from fleet.run.realtime import set_niceness; "
+            "target = os.getpriority(os.PRIO_PROCESS, 0) + 1; nice, line = set_niceness(target); "
+            "child = subprocess.run([sys.executable, '-c', 'import os; print(os.getpriority(os.PRIO_PROCESS, 0))'], "
+            "capture_output=True, text=True, check=True).stdout.strip(); "
+            "print(target, nice, line, child)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    target = int(out[0])
+    assert out == [str(target), str(target), "None", str(target)]

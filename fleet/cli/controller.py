@@ -66,7 +66,7 @@ from fleet.net.samples import stop_on_signals
 from fleet.net.transport import add_zenoh_args, apply_mode, zenoh_config, zenoh_error_text
 from fleet.run.agents import ID_FIELD, agent_zenoh_file
 from fleet.run.live import DEFAULT_HOST, DEFAULT_PORT, LiveOptions, parse_live
-from fleet.run.realtime import STOP_SIGNALS, RealtimeRun, RunOptions, StopRequest, agent_endpoint
+from fleet.run.realtime import STOP_SIGNALS, RealtimeRun, RunOptions, StopRequest, agent_endpoint, set_niceness
 
 PROG = "fleet-controller"
 
@@ -218,6 +218,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     config, options = prepare(args)  # everything checked before anything starts
+    _, refused = set_niceness(config.runtime.nice)  # before any agent is spawned: they inherit it
+    if refused and not args.quiet:
+        print(f"{PROG}: {refused}", file=sys.stderr, flush=True)
     if hasattr(signal, "SIGXFSZ"):  # a file size limit: the log's write fails with EFBIG (a log fault), no kill
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     with stop_on_signals(StopRequest(), STOP_SIGNALS) as stop:

@@ -108,6 +108,25 @@ def agent_endpoint(listen_endpoint: str) -> str:
     return f"{proto}/{host}:{port}"
 
 
+# --------------------------------------------------------------------------- scheduling
+
+
+def set_niceness(target: int | None) -> tuple[int, str | None]:
+    """Run this process (and the agents it will spawn: children inherit it) at niceness
+    ``target`` (``runtime.nice``; None: leave it). Returns the niceness it runs at and, when the
+    change was refused (lowering it needs root or CAP_SYS_NICE), one line saying so; the run goes
+    on either way."""
+    current = os.getpriority(os.PRIO_PROCESS, 0)
+    if target is None or target == current:
+        return current, None
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, target)
+    except OSError as exc:  # PermissionError without the privilege
+        return current, (f"runtime.nice = {target} not applied ({exc.strerror or exc}; lowering it needs root or "
+                         f"CAP_SYS_NICE): running at nice {current}")
+    return os.getpriority(os.PRIO_PROCESS, 0), None
+
+
 # --------------------------------------------------------------------------- Zenoh
 
 
@@ -377,7 +396,7 @@ class RealtimeRun:
         return {"mode": MODE, "law": self.law_name, "config_name": c.name, "fleet_id": c.fleet_id,
                 "rate_hz": c.rate_hz, "duration_s": self.options.duration_s,
                 "robots": list(c.robot_ids), "config_path": c.source_path,
-                "spawn": self.options.spawn, "pid": os.getpid()}
+                "spawn": self.options.spawn, "pid": os.getpid(), "nice": os.getpriority(os.PRIO_PROCESS, 0)}
 
     def _guarded_session(self) -> RunResult:
         """The session and the loop; every runtime fault becomes an exit-3 result."""

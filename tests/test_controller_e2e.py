@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -532,3 +533,45 @@ def test_the_niceness_is_set_before_the_agents_start_and_they_inherit_it():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     target = int(out[0])
     assert out == [str(target), str(target), "None", str(target)]
+
+
+# --------------------------------------------------------------------------- an overloaded controller
+
+#: fleet-controller with every sample's handling made ``pause`` seconds slower (argv[1]): a
+#: controller on a machine too slow for its fleet, without needing that machine
+_SLOW_CONTROLLER = (
+    "import sys, time; import fleet.run.loop as loop; handle = loop.ControlLoop.handle; "
+    "pause = float(sys.argv.pop(1)); "
+    "loop.ControlLoop.handle = lambda self, item: (time.sleep(pause), handle(self, item))[1]; "
+    "from fleet.cli.controller import main; sys.exit(main(sys.argv[1:]))"
+)
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("pause_s, code", [(0.018, 3), (0.002, 0)])
+def test_a_controller_that_cannot_keep_up_stops_the_fleet_in_one_line(tmp_path, pause_s, code):
+    """The lab's three robots send about 66 samples a second. At 18 ms a sample the controller
+    takes them in more slowly than they come: it stops every robot with exit 3 and one line
+    naming its own lag (found at half of max_state_age_s, before the states it takes ever later
+    look like robots not following); the log and summary say ``overloaded``. At 2 ms a sample,
+    the same run keeps up to its end."""
+    config = write_config(tmp_path, network=PERFECT, fleet_id=unique_fleet_id(), duration_s=4.0,
+                          runtime={"max_state_age_s": 2.0})
+    log = tmp_path / "run.mcap"
+    proc = subprocess.run([sys.executable, "-c", _SLOW_CONTROLLER, str(pause_s), "--config", str(config),
+                           "--log", str(log), "--json"], capture_output=True, text=True, timeout=90, cwd=tmp_path)
+    assert proc.returncode == code, proc.stderr
+    assert "Traceback" not in proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary == json.loads(summary_path_for(log).read_text())
+    if code == 3:
+        last = proc.stderr.strip().splitlines()[-1]
+        assert re.fullmatch(r"fleet-controller: error: the controller cannot keep up with the samples of 3 robots: "
+                            r"behind for \d+\.\d s \(limit 1 s, half of runtime\.max_state_age_s\); every robot "
+                            r"stopped", last), proc.stderr
+        assert summary["stopped_by"] == "overloaded"
+        fault = event(read_messages(log), "fault")
+        assert fault["reason"] == "overloaded" and fault["phase"] == "running"
+        assert event(read_messages(log), "stops_confirmed")["confirmed"]
+    else:
+        assert summary["stopped_by"] == "completed" and summary["ticks"] == 40

@@ -20,7 +20,16 @@ from fleet.log.digest import RunDigest
 from fleet.net import wire
 from fleet.run.core import ControllerCore
 from fleet.run.loop import ControlLoop, LoopSettings
-from fleet.run.protocol import CHECK_SLACK_S, START_PHASE, FleetMonitor, LoopHealth, not_following, tick_count
+from fleet.run.protocol import (
+    CHECK_SLACK_S,
+    OVERLOADED,
+    START_PHASE,
+    FleetMonitor,
+    LoopHealth,
+    not_following,
+    overload_fault,
+    tick_count,
+)
 from fleet.run.virtual import VIRTUAL_CTL, SimFleet, VirtualClock
 from robot_agent.core import build_core
 
@@ -39,6 +48,18 @@ def test_not_following_is_a_state_too_old_or_another_controller():
     foreign = np.array([True, False, False, False])
     assert not_following(ages, foreign, 1.0).tolist() == [True, False, True, True]
 
+
+
+def test_a_controller_behind_its_samples_for_half_the_state_age_is_overloaded():
+    """Behind for more than half of max_state_age_s: a fault naming the cause in one line; up to
+    it (and a controller that keeps up: backlog 0), none."""
+    assert overload_fault(0.0, 1.0, 1000) is None and overload_fault(0.5, 1.0, 1000) is None
+    fault = overload_fault(0.51, 1.0, 1000)
+    assert fault.reason == OVERLOADED == "overloaded"
+    assert fault.message == ("the controller cannot keep up with the samples of 1000 robots: behind for 0.5 s "
+                             "(limit 0.5 s, half of runtime.max_state_age_s); every robot stopped")
+    assert "\n" not in fault.message
+    assert overload_fault(1.9, 4.0, 3) is None and overload_fault(2.1, 4.0, 3).reason == OVERLOADED
 
 def test_loop_health_counts_stale_and_not_following_ticks():
     health = LoopHealth(IDS, 1.0, 0.1)

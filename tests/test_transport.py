@@ -301,6 +301,35 @@ def test_channel_queue_drains_every_channel_of_a_backlog_in_turn():
         pass
     assert len(q) == 0
 
+
+class _StepClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def now(self) -> float:
+        return self.t
+
+
+def test_channel_queue_backlog_is_the_time_since_it_last_emptied_every_channel():
+    """A pull that takes fewer samples than its room emptied every channel: caught up (backlog
+    0 then); pulls that fill their slice from a standing backlog leave the time since growing."""
+    session = _FakeSession({"state": 600, "truth": 10})
+    clock = _StepClock()
+    q = ChannelQueue(clock, batch=256)
+    q.subscribe(session, "state", "state")
+    q.subscribe(session, "truth", "truth")
+    assert q.backlog_s(clock.t) == 0.0  # nothing pulled yet
+    clock.t = 100.0
+    assert len(q.drain()) == 256  # 610 waiting: a full slice, not caught up
+    clock.t = 100.2
+    assert len(q.drain()) == 256
+    assert q.backlog_s(100.4) == pytest.approx(0.4)  # never caught up: behind since the first pull
+    clock.t = 100.5
+    assert len(q.drain()) == 610 - 512  # the rest: every channel empty at 100.5
+    assert q.backlog_s(100.5) == 0.0 and q.backlog_s(100.7) == pytest.approx(0.2)
+    clock.t = 100.7
+    assert q.drain() == [] and q.backlog_s(100.7) == 0.0  # an empty pull is caught up too
+
 def test_sample_queue_loses_no_wake_up_between_threads():
     """A producer thread against a consumer that waits whenever the queue looks empty: every
     sample arrives, in order, and a full queue counts what it drops instead of blocking."""

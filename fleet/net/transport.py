@@ -244,6 +244,7 @@ class ChannelQueue:
         self._channels: list[tuple[str, Any]] = []
         self._items: Any = collections.deque()
         self._turn = 0  # which channel a pull starts with (they take turns)
+        self._caught_up_t: float | None = None  # the last pull that emptied every channel
         self.dropped = 0  # a FIFO channel never drops: a full one holds Zenoh's sender back
 
     def subscribe(self, session: zenoh.Session, key: str, tag: str) -> Any:
@@ -271,9 +272,13 @@ class ChannelQueue:
         items = self._items
         room = self.batch - len(items)
         channels = self._channels
-        if room <= 0 or not channels:
+        if room <= 0:
             return
         t = self._clock.now()
+        if not channels or self._caught_up_t is None:  # behind, if at all, since the first look
+            self._caught_up_t = t
+        if not channels:
+            return
         start = self._turn % len(channels)
         self._turn += 1
         order = channels[start:] + channels[:start]
@@ -288,6 +293,13 @@ class ChannelQueue:
                     room -= 1
             if room <= 0:
                 return
+        self._caught_up_t = t  # room left after the second pass: every channel came up empty
+
+    def backlog_s(self, now: float) -> float:
+        """How long the channels have held samples the loop did not take [s]: ``now`` minus the
+        last pull that emptied every channel (or the first pull; 0 before it). A controller that
+        keeps up empties them between bursts; one that does not, never again."""
+        return 0.0 if self._caught_up_t is None else max(now - self._caught_up_t, 0.0)
 
     def get(self, timeout: float | None) -> Received | None:
         """The next sample, polling at most ``timeout`` seconds (``None``: forever); None if none."""

@@ -48,6 +48,7 @@ __all__ = [
     "tick_count", "schedule_start", "TickSchedule",
     "Event", "finite_list", "breach_flags", "diagnostics_record", "VIEW_DIAGNOSTICS",
     "BreachTracker", "BreachPolicy", "FleetMonitor", "Fault", "LoopHealth", "StopConfirmation", "not_following",
+    "OVERLOADED", "OVERLOAD_FRACTION", "overload_fault",
 ]
 
 #: The controller starts its tick schedule this fraction of a period after it first holds a
@@ -450,6 +451,29 @@ class Fault:
 
     reason: str
     message: str
+
+
+#: The fault reason (``stopped_by``) of a controller that cannot keep up with its samples.
+OVERLOADED = "overloaded"
+#: A controller behind its samples for this fraction of ``runtime.max_state_age_s`` is overloaded.
+OVERLOAD_FRACTION = 0.5
+
+
+def overload_fault(backlog_s: float, max_state_age_s: float, robots: int) -> Fault | None:
+    """The fault of a controller that has not caught up with its incoming samples for longer than
+    :data:`OVERLOAD_FRACTION` of ``max_state_age_s`` (``backlog_s``: since it last emptied its
+    queues [s]); None while it keeps up.
+
+    A controller that keeps up empties its queues between the agents' bursts, many times a
+    period; one that has not for half a second takes in samples more slowly than they come and
+    falls further behind. Found at half of ``max_state_age_s``, its own lag is named as the cause
+    before the robots' states, handled ever later, look like robots not following."""
+    limit = OVERLOAD_FRACTION * max_state_age_s
+    if not backlog_s > limit:
+        return None
+    return Fault(OVERLOADED, f"the controller cannot keep up with the samples of {robots} robots: behind for "
+                             f"{backlog_s:.1f} s (limit {limit:g} s, half of runtime.max_state_age_s); "
+                             "every robot stopped")
 
 
 class FleetMonitor:

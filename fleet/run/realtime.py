@@ -67,7 +67,7 @@ from fleet.run.claim import ControlClaim
 from fleet.run.core import ControllerCore
 from fleet.run.live import LiveOptions, LiveView, open_live
 from fleet.run.loop import TAG_ALIVE, TAG_GONE, ControlLoop, LoopOutcome, LoopSettings, TickRecord
-from fleet.run.protocol import START_PHASE, tick_count
+from fleet.run.protocol import START_PHASE, Fault, overload_fault, tick_count
 
 __all__ = [
     "MODE", "STOP_SIGNALS", "FLUSH_PERIOD_S", "RunOptions", "RunResult", "StopRequest", "FleetSession",
@@ -458,8 +458,23 @@ class RealtimeRun:
         loop = ControlLoop(ControllerCore(config.control, self.law_name, ctl), settings, transport, self.clock,
                            self._sink(), [list(e) for e in config.formation.edges_ids], stop=self.stop,
                            startup_check=self._agents_exited, say=self.say,
-                           fault_check=self.log.check if self.log is not None else None)
+                           fault_check=self._fault_check(transport.samples))
         return loop
+
+    def _fault_check(self, samples: ChannelQueue):
+        """The loop's fault check: the log's write errors, and while the run is running, a
+        controller that cannot keep up with its samples (:func:`~fleet.run.protocol.overload_fault`)."""
+        log, clock, limit, n = self.log, self.clock, self.config.runtime.max_state_age_s, self.config.n
+
+        def check() -> Fault | None:
+            fault = log.check() if log is not None else None
+            loop = self.loop
+            if fault is None and loop is not None and loop.phase == "running":
+                now = clock.now()  # behind since before the start (the agents' first reports) counts from t0
+                fault = overload_fault(min(samples.backlog_s(now), now - loop.t0), limit, n)
+            return fault
+
+        return check
 
     def _agents_exited(self) -> str | None:
         if self.agents is None:

@@ -538,11 +538,15 @@ def test_the_niceness_is_set_before_the_agents_start_and_they_inherit_it():
 # --------------------------------------------------------------------------- an overloaded controller
 
 #: fleet-controller with every sample's handling made ``pause`` seconds slower (argv[1]): a
-#: controller on a machine too slow for its fleet, without needing that machine
+#: controller on a machine too slow for its fleet, without needing that machine. Its queue hands
+#: out slices of 8 samples, not 256: at 18 ms a sample a full slice would hold the loop for 4.6 s,
+#: where a real one takes a few ms.
 _SLOW_CONTROLLER = (
-    "import sys, time; import fleet.run.loop as loop; handle = loop.ControlLoop.handle; "
-    "pause = float(sys.argv.pop(1)); "
+    "import sys, time; import fleet.run.loop as loop; import fleet.net.transport as transport; "
+    "handle = loop.ControlLoop.handle; pause = float(sys.argv.pop(1)); "
     "loop.ControlLoop.handle = lambda self, item: (time.sleep(pause), handle(self, item))[1]; "
+    "capacity, poll_s, _ = transport.ChannelQueue.__init__.__defaults__; "
+    "transport.ChannelQueue.__init__.__defaults__ = (capacity, poll_s, 8); "
     "from fleet.cli.controller import main; sys.exit(main(sys.argv[1:]))"
 )
 
@@ -552,9 +556,9 @@ _SLOW_CONTROLLER = (
 def test_a_controller_that_cannot_keep_up_stops_the_fleet_in_one_line(tmp_path, pause_s, code):
     """The lab's three robots send about 66 samples a second. At 18 ms a sample the controller
     takes them in more slowly than they come: it stops every robot with exit 3 and one line
-    naming its own lag (found at half of max_state_age_s, before the states it takes ever later
-    look like robots not following); the log and summary say ``overloaded``. At 2 ms a sample,
-    the same run keeps up to its end."""
+    naming its own lag (behind for max_state_age_s, 2 s here: the states it takes ever later are
+    then about 1 s old, not yet robots not following); the log and summary say ``overloaded``.
+    At 2 ms a sample, the same run keeps up to its end."""
     config = write_config(tmp_path, network=PERFECT, fleet_id=unique_fleet_id(), duration_s=4.0,
                           runtime={"max_state_age_s": 2.0})
     log = tmp_path / "run.mcap"
@@ -567,8 +571,8 @@ def test_a_controller_that_cannot_keep_up_stops_the_fleet_in_one_line(tmp_path, 
     if code == 3:
         last = proc.stderr.strip().splitlines()[-1]
         assert re.fullmatch(r"fleet-controller: error: the controller cannot keep up with the samples of 3 robots: "
-                            r"behind for \d+\.\d s \(limit 1 s, half of runtime\.max_state_age_s\); every robot "
-                            r"stopped", last), proc.stderr
+                            r"behind for \d+\.\d s \(runtime\.max_state_age_s = 2 s\); every robot stopped",
+                            last), proc.stderr
         assert summary["stopped_by"] == "overloaded"
         fault = event(read_messages(log), "fault")
         assert fault["reason"] == "overloaded" and fault["phase"] == "running"

@@ -50,16 +50,16 @@ def test_not_following_is_a_state_too_old_or_another_controller():
 
 
 
-def test_a_controller_behind_its_samples_for_half_the_state_age_is_overloaded():
-    """Behind for more than half of max_state_age_s: a fault naming the cause in one line; up to
-    it (and a controller that keeps up: backlog 0), none."""
-    assert overload_fault(0.0, 1.0, 1000) is None and overload_fault(0.5, 1.0, 1000) is None
-    fault = overload_fault(0.51, 1.0, 1000)
+def test_a_controller_behind_its_samples_for_the_state_age_is_overloaded():
+    """Behind for more than max_state_age_s: a fault naming the cause in one line; up to it (and
+    a controller that keeps up: backlog 0), none."""
+    assert overload_fault(0.0, 1.0, 1000) is None and overload_fault(1.0, 1.0, 1000) is None
+    fault = overload_fault(1.04, 1.0, 1000)
     assert fault.reason == OVERLOADED == "overloaded"
-    assert fault.message == ("the controller cannot keep up with the samples of 1000 robots: behind for 0.5 s "
-                             "(limit 0.5 s, half of runtime.max_state_age_s); every robot stopped")
+    assert fault.message == ("the controller cannot keep up with the samples of 1000 robots: behind for 1.0 s "
+                             "(runtime.max_state_age_s = 1 s); every robot stopped")
     assert "\n" not in fault.message
-    assert overload_fault(1.9, 4.0, 3) is None and overload_fault(2.1, 4.0, 3).reason == OVERLOADED
+    assert overload_fault(3.9, 4.0, 3) is None and overload_fault(4.1, 4.0, 3).reason == OVERLOADED
 
 def test_loop_health_counts_stale_and_not_following_ticks():
     health = LoopHealth(IDS, 1.0, 0.1)

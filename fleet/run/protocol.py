@@ -455,8 +455,10 @@ class Fault:
 
 #: The fault reason (``stopped_by``) of a controller that cannot keep up with its samples.
 OVERLOADED = "overloaded"
-#: A controller behind its samples for this fraction of ``runtime.max_state_age_s`` is overloaded.
-OVERLOAD_FRACTION = 0.5
+#: A controller behind its samples for this fraction of ``runtime.max_state_age_s`` is overloaded
+#: (at 0.5, a 100-robot compensated run beside two busy processes, which recovers from its
+#: lags and completes with every tick, was stopped once in three seeds).
+OVERLOAD_FRACTION = 1.0
 
 
 def overload_fault(backlog_s: float, max_state_age_s: float, robots: int) -> Fault | None:
@@ -465,15 +467,14 @@ def overload_fault(backlog_s: float, max_state_age_s: float, robots: int) -> Fau
     queues [s]); None while it keeps up.
 
     A controller that keeps up empties its queues between the agents' bursts, many times a
-    period; one that has not for half a second takes in samples more slowly than they come and
-    falls further behind. Found at half of ``max_state_age_s``, its own lag is named as the cause
-    before the robots' states, handled ever later, look like robots not following."""
+    period; one that has not for a whole ``max_state_age_s`` takes in samples more slowly than
+    they come and falls further behind, and is named as the cause (the robots' states, handled
+    ever later, would next look like robots not following)."""
     limit = OVERLOAD_FRACTION * max_state_age_s
     if not backlog_s > limit:
         return None
     return Fault(OVERLOADED, f"the controller cannot keep up with the samples of {robots} robots: behind for "
-                             f"{backlog_s:.1f} s (limit {limit:g} s, half of runtime.max_state_age_s); "
-                             "every robot stopped")
+                             f"{backlog_s:.1f} s (runtime.max_state_age_s = {limit:g} s); every robot stopped")
 
 
 class FleetMonitor:

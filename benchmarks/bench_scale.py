@@ -215,6 +215,7 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
         "delivery_ratio": summary.get("delivery_ratio"),
         "worst_margin": summary.get("worst_margin"),
         "violations": [k for k, v in summary["violations"].items() if v],
+        "stopped_by": summary.get("stopped_by"),
         "log_summary_equal": _log_summary_equal(log_path, summary),
         "log_mb": log_path.stat().st_size / 1e6,
     }
@@ -313,7 +314,8 @@ def print_compensation(rows: list[dict]) -> None:
 def print_runs(rows: list[dict], duration: float) -> None:
     print(f"\nReal-time runs, 10 Hz, {duration:g} s each (summary figures; CPU as % of one core)")
     head = ("robots", "law", "link", "seed", "busy", "ticks", "missed", "compute p99", "ctl CPU", "agents CPU",
-            "fresh <= 2 periods", "queue dropped", "delivery", "worst margin", "violations", "log summary equal")
+            "fresh <= 2 periods", "queue dropped", "delivery", "worst margin", "violations", "stopped by",
+            "log summary equal")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in rows:
@@ -321,7 +323,7 @@ def print_runs(rows: list[dict], duration: float) -> None:
               f"| {r['missed']} | {r['summary_compute_p99_ms']:.2f} ms | {r['summary_cpu_pct']:.0f} % "
               f"| {r['cpu_agents_pct']:.0f} % | {100 * r['fresh_share']:.1f} % | {r['queue_dropped']} "
               f"| {r['delivery_ratio']:.3f} | {r['worst_margin']:+.3f} | {', '.join(r['violations']) or 'none'} "
-              f"| {'yes' if r['log_summary_equal'] else 'NO'} |")
+              f"| {r['stopped_by']} | {'yes' if r['log_summary_equal'] else 'NO'} |")
 
 
 def median_rows(rows: list[dict]) -> dict:

@@ -332,7 +332,7 @@ def test_a_log_read_without_summarising_has_the_same_statistics_and_summary(synt
     asked for the summary all the same, the log is read again and gives the same one."""
     quick, full = read_log(synthetic_log, keep_messages=False, summarise=False), read_log(synthetic_log,
                                                                                         keep_messages=False)
-    assert quick.digest(ground_truth=False).reducer.samples == 0 < full.digest().reducer.samples
+    assert quick.digest(ground_truth=False).reducer is None and full.digest().reducer.samples > 0
     assert info_dict(quick) == info_dict(full)
     assert quick.summary() == full.summary() == read_log(synthetic_log).recorded_summary
 

@@ -83,7 +83,8 @@ class RunDigest:
         self.links = {rid: shared[rid] for rid in self.robot_ids}
         self.ground_truth = bool(ground_truth)
         self.aligner = TruthAligner(self.robot_ids)
-        self.reducer = SummaryReducer(setup, law)
+        # only a digest that takes the ground truth reduces it (nor builds the eigensolver for it)
+        self.reducer = SummaryReducer(setup, law) if self.ground_truth else None
         self.keep_trajectory = bool(keep_trajectory)
         self._blocks: list[tuple[np.ndarray, np.ndarray]] = []
         # state stamps: counted once they are behind the last tick (in the run window or not)

@@ -184,27 +184,36 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
         time.sleep(1.0)
         agents = children(proc.pid)
         a = snapshot(proc.pid, agents)
-        time.sleep(max(0.5, t_up + duration - 1.5 - time.monotonic()))
-        b = snapshot(proc.pid, agents)
+        end = t_up + duration - 1.5
+        while time.monotonic() < end and proc.poll() is None:  # a run that stops early: no CPU figures
+            time.sleep(0.1)
+        b = snapshot(proc.pid, agents) if proc.poll() is None else None
         code = proc.wait(duration + 120)
     finally:
         if proc.poll() is None:
             proc.kill()
-    if code != 0:
-        raise SystemExit(f"bench: the {n}-robot run exited {code}:\n{err_path.read_text()}")
-    summary = json.loads(out_path.read_text())
+    try:
+        summary = json.loads(out_path.read_text())
+    except json.JSONDecodeError:
+        raise SystemExit(f"bench: the {n}-robot run exited {code}:\n{err_path.read_text()}") from None
+    if code != 0:  # a fault (e.g. an overloaded controller): reported as the run's result, and the bench goes on
+        lines = err_path.read_text(errors="replace").strip().splitlines()
+        print(f"bench: the {n}-robot run exited {code}: {lines[-1] if lines else ''}", file=sys.stderr)
     log = read_messages(log_path)
     lat, lat_put = latencies_ms(log, raw["fleet_id"], summary["robots"])
     compute = [m.decode().get("compute_s", math.nan) * 1e3 for m in log.topic(DIAGNOSTICS_TOPIC)]
-    wall = b[0] - a[0]
-    ctl_pct, agents_pct = 100 * (b[1] - a[1]) / wall, 100 * (b[2] - a[2]) / wall
+    if b is None:
+        ctl_pct = agents_pct = math.nan
+    else:
+        wall = b[0] - a[0]
+        ctl_pct, agents_pct = 100 * (b[1] - a[1]) / wall, 100 * (b[2] - a[2]) / wall
     return {
         "robots": n, "agents": len(agents), "ticks": summary["ticks"], "missed": summary["missed_ticks"],
         "lateness_p50_ms": 1e3 * summary["tick_lateness_s"]["p50"],
         "lateness_p99_ms": 1e3 * summary["tick_lateness_s"]["p99"],
         "lateness_max_ms": 1e3 * summary["tick_lateness_s"]["max"],
         "tick_compute_p50_ms": pct(compute, 50), "tick_compute_p99_ms": pct(compute, 99),
-        "latency_p50_ms": pct(lat, 50), "latency_p99_ms": pct(lat, 99), "latency_max_ms": max(lat),
+        "latency_p50_ms": pct(lat, 50), "latency_p99_ms": pct(lat, 99), "latency_max_ms": max(lat, default=math.nan),
         "put_latency_p50_ms": pct(lat_put, 50), "put_latency_p99_ms": pct(lat_put, 99),
         "cpu_controller_pct": ctl_pct, "cpu_agents_pct": agents_pct,
         "cpu_per_robot_pct": (ctl_pct + agents_pct) / n,
@@ -215,7 +224,7 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
         "delivery_ratio": summary.get("delivery_ratio"),
         "worst_margin": summary.get("worst_margin"),
         "violations": [k for k, v in summary["violations"].items() if v],
-        "stopped_by": summary.get("stopped_by"),
+        "stopped_by": summary.get("stopped_by"), "exit_code": code,
         "log_summary_equal": _log_summary_equal(log_path, summary),
         "log_mb": log_path.stat().st_size / 1e6,
     }
@@ -323,7 +332,13 @@ def print_runs(rows: list[dict], duration: float) -> None:
               f"| {r['missed']} | {r['summary_compute_p99_ms']:.2f} ms | {r['summary_cpu_pct']:.0f} % "
               f"| {r['cpu_agents_pct']:.0f} % | {100 * r['fresh_share']:.1f} % | {r['queue_dropped']} "
               f"| {r['delivery_ratio']:.3f} | {r['worst_margin']:+.3f} | {', '.join(r['violations']) or 'none'} "
-              f"| {r['stopped_by']} | {'yes' if r['log_summary_equal'] else 'NO'} |")
+              f"| {_stopped(r)} | {'yes' if r['log_summary_equal'] else 'NO'} |")
+
+
+def _stopped(row: dict) -> str:
+    """Why a run stopped, with its exit code when it was a fault."""
+    code = row.get("exit_code")
+    return f"{row['stopped_by']} (exit {code})" if code else str(row["stopped_by"])
 
 
 def median_rows(rows: list[dict]) -> dict:

@@ -201,9 +201,10 @@ def test_stalled_viewer_does_not_hold_up_the_publisher():
             for _ in range(20):  # 1000 ticks, about 6 MB of scenes, never read by the viewer
                 for rec in records:
                     live.tick(rec)
-            assert wait_until(lambda: not live._items, 60), len(live._items)
+            # the queue empties as the last item is taken, before it is published: wait for both
+            assert wait_until(lambda: not live._items and live.published >= 4 * 1000, 60), \
+                (len(live._items), live.published)
             assert live.dropped == 0 and live.errors == 0, live.last_error
-            assert live.published >= 4 * 1000
             live.close()  # returns although the viewer never reads (the server's stop is left to time out)
             assert live._thread is None and live._server is None
     finally:

@@ -48,7 +48,7 @@ __all__ = [
     "tick_count", "schedule_start", "TickSchedule",
     "Event", "finite_list", "breach_flags", "diagnostics_record", "VIEW_DIAGNOSTICS",
     "BreachTracker", "BreachPolicy", "FleetMonitor", "Fault", "LoopHealth", "StopConfirmation", "not_following",
-    "OVERLOADED", "OVERLOAD_FRACTION", "overload_fault",
+    "OVERLOADED", "overload_fault",
 ]
 
 #: The controller starts its tick schedule this fraction of a period after it first holds a
@@ -455,26 +455,24 @@ class Fault:
 
 #: The fault reason (``stopped_by``) of a controller that cannot keep up with its samples.
 OVERLOADED = "overloaded"
-#: A controller behind its samples for this fraction of ``runtime.max_state_age_s`` is overloaded
-#: (at 0.5, a 100-robot compensated run beside two busy processes, which recovers from its
-#: lags and completes with every tick, was stopped once in three seeds).
-OVERLOAD_FRACTION = 1.0
 
 
 def overload_fault(backlog_s: float, max_state_age_s: float, robots: int) -> Fault | None:
     """The fault of a controller that has not caught up with its incoming samples for longer than
-    :data:`OVERLOAD_FRACTION` of ``max_state_age_s`` (``backlog_s``: since it last emptied its
-    queues [s]); None while it keeps up.
+    ``max_state_age_s`` (``backlog_s``: since it last emptied its queues [s]); None while it
+    keeps up.
 
     A controller that keeps up empties its queues between the agents' bursts, many times a
     period; one that has not for a whole ``max_state_age_s`` takes in samples more slowly than
     they come and falls further behind, and is named as the cause (the robots' states, handled
-    ever later, would next look like robots not following)."""
-    limit = OVERLOAD_FRACTION * max_state_age_s
-    if not backlog_s > limit:
+    ever later, would next look like robots not following). Half of it was too little: a
+    100-robot compensated run beside two busy processes, which recovers from its lags and
+    completes every tick, was stopped once in three seeds."""
+    if not backlog_s > max_state_age_s:
         return None
     return Fault(OVERLOADED, f"the controller cannot keep up with the samples of {robots} robots: behind for "
-                             f"{backlog_s:.1f} s (runtime.max_state_age_s = {limit:g} s); every robot stopped")
+                             f"{backlog_s:.1f} s (runtime.max_state_age_s = {max_state_age_s:g} s); "
+                             "every robot stopped")
 
 
 class FleetMonitor:

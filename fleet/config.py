@@ -137,6 +137,8 @@ class RuntimeConfig:
         [s] (:mod:`fleet.run.claim`: long enough for a claim token to reach every session).
     nice : the scheduling niceness ``fleet-controller`` runs at, and the agents it spawns inherit
         (-20..19; default :data:`DEFAULT_NICE`); None leaves the inherited one.
+    nice_given : the configuration set ``nice`` (a refused default goes unsaid: one line more
+        would make every fault of an unprivileged run two lines).
     """
 
     listen: tuple[str, ...] = ()
@@ -147,6 +149,7 @@ class RuntimeConfig:
     stop_timeout_s: float = 3.0
     claim_window_s: float = 0.5
     nice: int | None = DEFAULT_NICE
+    nice_given: bool = False
 
     def breach_policy(self, default: str) -> str:
         """``on_breach``, or ``default`` (the command's) when the configuration leaves it unset."""
@@ -581,7 +584,8 @@ def _runtime(value: Any) -> RuntimeConfig:
     nice = value.get("nice", DEFAULT_NICE)
     if nice is not None and (isinstance(nice, bool) or not isinstance(nice, int) or not -20 <= nice <= 19):
         raise ConfigError("runtime.nice", "expected an integer niceness from -20 to 19, or null", nice)
-    return RuntimeConfig(tuple(listen), timeout, policy, max_age, on_breach, stop_timeout, claim_window, nice)
+    return RuntimeConfig(tuple(listen), timeout, policy, max_age, on_breach, stop_timeout, claim_window, nice,
+                         "nice" in value)
 
 
 def _check_assumption_1(robots, formation: FormationSpec, ppc: PPCParams) -> None:

@@ -579,3 +579,37 @@ def test_a_controller_that_cannot_keep_up_stops_the_fleet_in_one_line(tmp_path, 
         assert event(read_messages(log), "stops_confirmed")["confirmed"]
     else:
         assert summary["stopped_by"] == "completed" and summary["ticks"] == 40
+
+
+#: fleet-controller as an unprivileged user sees it: every change of niceness refused
+_UNPRIVILEGED_CONTROLLER = (
+    "import os, sys\n"
+    "def refuse(*args):\n"
+    "    raise PermissionError(1, 'Operation not permitted')\n"
+    "os.setpriority = refuse\n"
+    "from fleet.cli.controller import main\n"
+    "sys.exit(main(sys.argv[1:]))\n"
+)
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("runtime, lines", [({}, 1), ({"nice": -5}, 2)])
+def test_a_refused_default_niceness_leaves_a_fault_one_line(tmp_path, runtime, lines):
+    """Unprivileged, the default runtime.nice is refused without a word (the log's metadata has
+    the niceness): a fault -- here the live view's port taken -- stays one line. A nice the
+    configuration asks for and does not get is said, in one line before it."""
+    import socket
+
+    config = write_config(tmp_path, network=PERFECT, fleet_id=unique_fleet_id(), duration_s=1.0, runtime=runtime)
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = subprocess.run([sys.executable, "-c", _UNPRIVILEGED_CONTROLLER, "--config", str(config),
+                               "--log", str(tmp_path / "run.mcap"), "--live", str(port)],
+                              capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 3, proc.stderr
+    got = proc.stderr.strip().splitlines()
+    assert len(got) == lines and got[-1].startswith(f"fleet-controller: error: --live 127.0.0.1:{port}: "), got
+    if lines == 2:
+        assert got[0].startswith("fleet-controller: runtime.nice = -5 not applied (Operation not permitted")

@@ -219,7 +219,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _run(args: argparse.Namespace) -> int:
     config, options = prepare(args)  # everything checked before anything starts
     _, refused = set_niceness(config.runtime.nice)  # before any agent is spawned: they inherit it
-    if refused and not args.quiet:
+    if refused and config.runtime.nice_given and not args.quiet:  # the log's metadata has it either way
         print(f"{PROG}: {refused}", file=sys.stderr, flush=True)
     if hasattr(signal, "SIGXFSZ"):  # a file size limit: the log's write fails with EFBIG (a log fault), no kill
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)

@@ -71,7 +71,7 @@ from fleet.run.protocol import START_PHASE, Fault, overload_fault, tick_count
 
 __all__ = [
     "MODE", "STOP_SIGNALS", "FLUSH_PERIOD_S", "RunOptions", "RunResult", "StopRequest", "FleetSession",
-    "ZenohTransport", "RealtimeRun", "agent_endpoint",
+    "ZenohTransport", "RealtimeRun", "agent_endpoint", "set_niceness",
 ]
 
 MODE = "realtime"

@@ -496,9 +496,11 @@ class DelayEstimators:
 
     #: :meth:`due` fits the queued pairs once this many are waiting (a search's price is mostly
     #: numpy's per-call overhead: on the 100-robot fleet's pairs, 315 us a pair in searches of 16,
-    #: 153 in searches of 48, 82 in searches of 192; the lab's 3 robots never queue this many
-    #: within MAX_WAIT ticks) ...
-    BATCH = 128
+    #: 153 in searches of 48; in a 20 s run, 115-139 in searches of about 145 (a BATCH of 128)
+    #: against 85-102 in searches of about 225 (256: the 100-robot fleet's queue is then fitted
+    #: every MAX_WAIT ticks, 20-25 ms after a tick's commands are out); the lab's 3 robots never
+    #: queue this many within MAX_WAIT ticks) ...
+    BATCH = 256
     #: ... or once the oldest has waited this many calls (ticks)
     MAX_WAIT = 5
 

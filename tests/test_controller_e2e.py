@@ -581,6 +581,45 @@ def test_a_controller_that_cannot_keep_up_stops_the_fleet_in_one_line(tmp_path, 
         assert summary["stopped_by"] == "completed" and summary["ticks"] == 40
 
 
+#: fleet-controller whose loop stops for ``pause`` seconds (argv[1]) at its 15th tick, as a
+#: process that gets no CPU does: no tick, no look at its queues meanwhile
+_STALLING_CONTROLLER = (
+    "import sys, time; import fleet.run.loop as loop; "
+    "tick = loop.ControlLoop._tick; pause = float(sys.argv.pop(1)); "
+    "loop.ControlLoop._tick = lambda self, now, k, late: (time.sleep(pause) if k == 15 else None, "
+    "tick(self, now, k, late))[1]; "
+    "from fleet.cli.controller import main; sys.exit(main(sys.argv[1:]))"
+)
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("pause_s, code", [(2.6, 3), (1.0, 0)])
+def test_a_controller_whose_loop_stalls_stops_the_fleet_in_one_line_naming_the_stall(tmp_path, pause_s, code):
+    """A loop that does not run for 2.6 s (max_state_age_s 2 s) finds its robots' states that old
+    when it runs again: every robot stopped, exit 3, one line naming the stall rather than an
+    overload (``stalled``). A 1 s stall is missed ticks, and the run goes on to its end (``on_breach:
+    continue``: a second without commands can take the lab's formation past a bound)."""
+    config = write_config(tmp_path, network=PERFECT, fleet_id=unique_fleet_id(), duration_s=4.0,
+                          runtime={"max_state_age_s": 2.0, "on_breach": "continue"})
+    log = tmp_path / "run.mcap"
+    proc = subprocess.run([sys.executable, "-c", _STALLING_CONTROLLER, str(pause_s), "--config", str(config),
+                           "--log", str(log), "--json"], capture_output=True, text=True, timeout=90, cwd=tmp_path)
+    assert proc.returncode == code, proc.stderr
+    assert "Traceback" not in proc.stderr
+    summary = json.loads(proc.stdout)
+    if code == 3:
+        last = proc.stderr.strip().splitlines()[-1]
+        assert re.fullmatch(r"fleet-controller: error: the controller's loop stalled for 2\.\d s \(no CPU for it, or "
+                            r"blocked\): the states of its 3 robots are 2\.\d s old \(runtime\.max_state_age_s = 2 s\); "
+                            r"every robot stopped", last), proc.stderr
+        assert summary["stopped_by"] == "stalled"
+        fault = event(read_messages(log), "fault")
+        assert fault["reason"] == "stalled" and fault["phase"] == "running"
+        assert event(read_messages(log), "stops_confirmed")["confirmed"]
+    else:
+        assert summary["stopped_by"] == "completed" and summary["missed_ticks"] >= 9
+
+
 #: fleet-controller as an unprivileged user sees it: every change of niceness refused
 _UNPRIVILEGED_CONTROLLER = (
     "import os, sys\n"

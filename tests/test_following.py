@@ -23,6 +23,7 @@ from fleet.run.loop import ControlLoop, LoopSettings
 from fleet.run.protocol import (
     CHECK_SLACK_S,
     OVERLOADED,
+    STALLED,
     START_PHASE,
     FleetMonitor,
     LoopHealth,
@@ -60,6 +61,19 @@ def test_a_controller_behind_its_samples_for_the_state_age_is_overloaded():
                              "(runtime.max_state_age_s = 1 s); every robot stopped")
     assert "\n" not in fault.message
     assert overload_fault(3.9, 4.0, 3) is None and overload_fault(4.1, 4.0, 3).reason == OVERLOADED
+
+
+def test_a_controller_behind_because_its_loop_did_not_run_is_stalled():
+    """Behind for the state age because the loop did not look at its queues for most of it: the
+    line says the loop stalled (the machine's fault, not the fleet's size); looking every few
+    ms but behind all the same is still an overload; under the limit, neither."""
+    fault = overload_fault(1.04, 1.0, 100, stalled_s=0.95)
+    assert fault.reason == STALLED == "stalled"
+    assert fault.message == ("the controller's loop stalled for 0.9 s (no CPU for it, or blocked): the states of "
+                             "its 100 robots are 1.0 s old (runtime.max_state_age_s = 1 s); every robot stopped")
+    assert overload_fault(1.04, 1.0, 100, stalled_s=0.52).reason == STALLED
+    assert overload_fault(1.04, 1.0, 100, stalled_s=0.51).reason == OVERLOADED
+    assert overload_fault(0.99, 1.0, 100, stalled_s=0.99) is None
 
 def test_loop_health_counts_stale_and_not_following_ticks():
     health = LoopHealth(IDS, 1.0, 0.1)

@@ -330,6 +330,31 @@ def test_channel_queue_backlog_is_the_time_since_it_last_emptied_every_channel()
     clock.t = 100.7
     assert q.drain() == [] and q.backlog_s(100.7) == 0.0  # an empty pull is caught up too
 
+
+def test_channel_queue_stall_is_the_longest_time_without_a_look_since_it_was_last_caught_up():
+    """Pulls every 10 ms through a backlog: behind, but never stalled for longer than 10 ms; a
+    loop that does not look for 0.9 s is stalled that long, also after it looks again, until a
+    pull empties every channel."""
+    session = _FakeSession({"state": 3000})
+    clock = _StepClock()
+    q = ChannelQueue(clock, batch=256)
+    q.subscribe(session, "state", "state")
+    assert q.stalled_s(clock.t) == 0.0  # no look yet
+    for k in range(4):  # 100.00 .. 100.03: slices of a standing backlog
+        clock.t = 100.0 + 0.01 * k
+        assert len(q.drain()) == 256
+    assert q.backlog_s(100.03) == pytest.approx(0.03) and q.stalled_s(100.03) == pytest.approx(0.01)
+    assert q.stalled_s(100.05) == pytest.approx(0.02)  # now counts as a look
+    clock.t = 100.93  # no look for 0.9 s
+    assert q.stalled_s(clock.t) == pytest.approx(0.9)
+    assert len(q.drain()) == 256
+    clock.t = 100.94
+    assert len(q.drain()) == 256  # looking again every 10 ms: the stall stays on record ...
+    assert q.stalled_s(100.94) == pytest.approx(0.9) and q.backlog_s(100.94) == pytest.approx(0.94)
+    while len(q.drain()) == 256:
+        clock.t += 0.01
+    assert q.stalled_s(clock.t) == 0.0 and q.backlog_s(clock.t) == 0.0  # ... until it is caught up
+
 def test_sample_queue_loses_no_wake_up_between_threads():
     """A producer thread against a consumer that waits whenever the queue looks empty: every
     sample arrives, in order, and a full queue counts what it drops instead of blocking."""

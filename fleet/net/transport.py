@@ -245,6 +245,8 @@ class ChannelQueue:
         self._items: Any = collections.deque()
         self._turn = 0  # which channel a pull starts with (they take turns)
         self._caught_up_t: float | None = None  # the last pull that emptied every channel
+        self._looked_t: float | None = None  # the last pull
+        self._longest_gap = 0.0  # the longest time between two pulls since the last caught up [s]
         self.dropped = 0  # a FIFO channel never drops: a full one holds Zenoh's sender back
 
     def subscribe(self, session: zenoh.Session, key: str, tag: str) -> Any:
@@ -275,8 +277,12 @@ class ChannelQueue:
         if room <= 0:
             return
         t = self._clock.now()
+        if self._looked_t is not None and t - self._looked_t > self._longest_gap:
+            self._longest_gap = t - self._looked_t
+        self._looked_t = t
         if not channels or self._caught_up_t is None:  # behind, if at all, since the first look
             self._caught_up_t = t
+            self._longest_gap = 0.0
         if not channels:
             return
         start = self._turn % len(channels)
@@ -294,12 +300,21 @@ class ChannelQueue:
             if room <= 0:
                 return
         self._caught_up_t = t  # room left after the second pass: every channel came up empty
+        self._longest_gap = 0.0
 
     def backlog_s(self, now: float) -> float:
         """How long the channels have held samples the loop did not take [s]: ``now`` minus the
         last pull that emptied every channel (or the first pull; 0 before it). A controller that
         keeps up empties them between bursts; one that does not, never again."""
         return 0.0 if self._caught_up_t is None else max(now - self._caught_up_t, 0.0)
+
+    def stalled_s(self, now: float) -> float:
+        """The longest the loop went without looking at its channels since it last emptied them
+        [s] (``now`` counts as a look): a loop that fell behind because it did not run -- its
+        process got no CPU, or was blocked -- rather than because it runs too slowly for its
+        samples, which it looks at every few milliseconds."""
+        gap = 0.0 if self._looked_t is None else max(now - self._looked_t, 0.0)
+        return max(self._longest_gap, gap)
 
     def get(self, timeout: float | None) -> Received | None:
         """The next sample, polling at most ``timeout`` seconds (``None``: forever); None if none."""

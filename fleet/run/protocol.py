@@ -48,7 +48,7 @@ __all__ = [
     "tick_count", "schedule_start", "TickSchedule",
     "Event", "finite_list", "breach_flags", "diagnostics_record", "VIEW_DIAGNOSTICS",
     "BreachTracker", "BreachPolicy", "FleetMonitor", "Fault", "LoopHealth", "StopConfirmation", "not_following",
-    "OVERLOADED", "overload_fault",
+    "OVERLOADED", "STALLED", "overload_fault",
 ]
 
 #: The controller starts its tick schedule this fraction of a period after it first holds a
@@ -455,9 +455,11 @@ class Fault:
 
 #: The fault reason (``stopped_by``) of a controller that cannot keep up with its samples.
 OVERLOADED = "overloaded"
+#: ... and of one whose loop did not run for most of that time
+STALLED = "stalled"
 
 
-def overload_fault(backlog_s: float, max_state_age_s: float, robots: int) -> Fault | None:
+def overload_fault(backlog_s: float, max_state_age_s: float, robots: int, stalled_s: float = 0.0) -> Fault | None:
     """The fault of a controller that has not caught up with its incoming samples for longer than
     ``max_state_age_s`` (``backlog_s``: since it last emptied its queues [s]); None while it
     keeps up.
@@ -467,12 +469,21 @@ def overload_fault(backlog_s: float, max_state_age_s: float, robots: int) -> Fau
     they come and falls further behind, and is named as the cause (the robots' states, handled
     ever later, would next look like robots not following). Half of it was too little: a
     100-robot compensated run beside two busy processes, which recovers from its lags and
-    completes every tick, was stopped once in three seeds."""
+    completes every tick, was stopped once in three seeds.
+
+    ``stalled_s``: the longest the loop went without looking at its queues meanwhile. When that
+    is most of the backlog the loop did not run at all (its process got no CPU, or was blocked:
+    seen for 0.95 s beside two busy processes, the agents reporting on time throughout), and the
+    fault says so (``stalled``): the remedy is the machine, not a smaller fleet."""
     if not backlog_s > max_state_age_s:
         return None
+    limit = f"runtime.max_state_age_s = {max_state_age_s:g} s"
+    if stalled_s >= 0.5 * backlog_s:
+        return Fault(STALLED, f"the controller's loop stalled for {stalled_s:.1f} s (no CPU for it, or blocked): "
+                              f"the states of its {robots} robots are {backlog_s:.1f} s old ({limit}); "
+                              "every robot stopped")
     return Fault(OVERLOADED, f"the controller cannot keep up with the samples of {robots} robots: behind for "
-                             f"{backlog_s:.1f} s (runtime.max_state_age_s = {max_state_age_s:g} s); "
-                             "every robot stopped")
+                             f"{backlog_s:.1f} s ({limit}); every robot stopped")
 
 
 class FleetMonitor:

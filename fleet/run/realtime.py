@@ -471,7 +471,7 @@ class RealtimeRun:
             loop = self.loop
             if fault is None and loop is not None and loop.phase == "running":
                 now = clock.now()  # behind since before the start (the agents' first reports) counts from t0
-                fault = overload_fault(min(samples.backlog_s(now), now - loop.t0), limit, n)
+                fault = overload_fault(min(samples.backlog_s(now), now - loop.t0), limit, n, samples.stalled_s(now))
             return fault
 
         return check

@@ -166,11 +166,19 @@ def run_realtime(n: int, duration: float, per_agent: int, workdir: Path, network
             h.wait()
 
 
+#: ``--stall-dumps``: run the controller through ``stall_dump.py`` (its threads' stacks written to
+#: ``<run>.stalls.txt`` whenever its loop is quiet for 0.25 s)
+STALL_DUMPS = False
+
+
 def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path) -> dict:
     workdir = cfg.parent
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
-    cmd = [sys.executable, "-m", "fleet.cli.controller", "--config", str(cfg), "--duration", repr(duration),
+    dump_path = log_path.with_suffix(".stalls.txt")
+    launcher = [str(Path(__file__).with_name("stall_dump.py")), str(dump_path)] if STALL_DUMPS else ["-m",
+                                                                                                   "fleet.cli.controller"]
+    cmd = [sys.executable, *launcher, "--config", str(cfg), "--duration", repr(duration),
            "--log", str(log_path), "--robots-per-agent", str(per_agent)]
     with open(out_path, "wb") as out, open(err_path, "wb") as err:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=env, cwd=workdir)
@@ -199,9 +207,13 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
     if code != 0:  # a fault (e.g. an overloaded controller): reported as the run's result, and the bench goes on
         lines = err_path.read_text(errors="replace").strip().splitlines()
         print(f"bench: the {n}-robot run exited {code}: {lines[-1] if lines else ''}", file=sys.stderr)
+    if STALL_DUMPS and dump_path.exists() and (dumps := dump_path.read_text().count("Timeout (")):
+        print(f"bench: {dumps} stall dump(s) of the {n}-robot run in {dump_path}", file=sys.stderr)
     log = read_messages(log_path)
     lat, lat_put = latencies_ms(log, raw["fleet_id"], summary["robots"])
-    compute = [m.decode().get("compute_s", math.nan) * 1e3 for m in log.topic(DIAGNOSTICS_TOPIC)]
+    diagnostics = list(log.topic(DIAGNOSTICS_TOPIC))
+    compute = [m.decode().get("compute_s", math.nan) * 1e3 for m in diagnostics]
+    tick_times = np.array([m.log_time_s for m in diagnostics])
     if b is None:
         ctl_pct = agents_pct = math.nan
     else:
@@ -212,6 +224,8 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
         "lateness_p50_ms": 1e3 * summary["tick_lateness_s"]["p50"],
         "lateness_p99_ms": 1e3 * summary["tick_lateness_s"]["p99"],
         "lateness_max_ms": 1e3 * summary["tick_lateness_s"]["max"],
+        # the loop's longest quiet spell: a stall shows here, not in the lateness of the ticks it skipped
+        "longest_tick_gap_ms": 1e3 * float(np.diff(tick_times).max()) if tick_times.size > 1 else math.nan,
         "tick_compute_p50_ms": pct(compute, 50), "tick_compute_p99_ms": pct(compute, 99),
         "latency_p50_ms": pct(lat, 50), "latency_p99_ms": pct(lat, 99), "latency_max_ms": max(lat, default=math.nan),
         "put_latency_p50_ms": pct(lat_put, 50), "put_latency_p99_ms": pct(lat_put, 99),
@@ -322,14 +336,15 @@ def print_compensation(rows: list[dict]) -> None:
 
 def print_runs(rows: list[dict], duration: float) -> None:
     print(f"\nReal-time runs, 10 Hz, {duration:g} s each (summary figures; CPU as % of one core)")
-    head = ("robots", "law", "link", "seed", "busy", "ticks", "missed", "compute p99", "ctl CPU", "agents CPU",
-            "fresh <= 2 periods", "queue dropped", "delivery", "worst margin", "violations", "stopped by",
-            "log summary equal")
+    head = ("robots", "law", "link", "seed", "busy", "ticks", "missed", "longest tick gap", "compute p99", "ctl CPU",
+            "agents CPU", "fresh <= 2 periods", "queue dropped", "delivery", "worst margin", "violations",
+            "stopped by", "log summary equal")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in rows:
         print(f"| {r['robots']} | {r['law']} | {r['link']} | {r['seed']} | {r['busy']} | {r['ticks']} "
-              f"| {r['missed']} | {r['summary_compute_p99_ms']:.2f} ms | {r['summary_cpu_pct']:.0f} % "
+              f"| {r['missed']} | {r['longest_tick_gap_ms']:.0f} ms | {r['summary_compute_p99_ms']:.2f} ms "
+              f"| {r['summary_cpu_pct']:.0f} % "
               f"| {r['cpu_agents_pct']:.0f} % | {100 * r['fresh_share']:.1f} % | {r['queue_dropped']} "
               f"| {r['delivery_ratio']:.3f} | {r['worst_margin']:+.3f} | {', '.join(r['violations']) or 'none'} "
               f"| {_stopped(r)} | {'yes' if r['log_summary_equal'] else 'NO'} |")
@@ -406,7 +421,12 @@ def main(argv=None) -> int:
     parser.add_argument("--skip-law", action="store_true")
     parser.add_argument("--keep", metavar="DIR", help="keep configs, logs and outputs in DIR")
     parser.add_argument("--json", metavar="FILE", help="write every number as JSON")
+    parser.add_argument("--stall-dumps", action="store_true",
+                        help="write the controller's thread stacks whenever its loop is quiet for 0.25 s "
+                             "(<run>.stalls.txt beside its log; see stall_dump.py)")
     args = parser.parse_args(argv)
+    global STALL_DUMPS
+    STALL_DUMPS = args.stall_dumps
     if args.duration < 4:
         parser.error("--duration must be at least 4 s (the CPU window skips the first and last second)")
     print(f"host: {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, Python "

@@ -551,6 +551,28 @@ _SLOW_CONTROLLER = (
 )
 
 
+def _run_wrapped(tmp_path, wrapper: str, pause_s: float, **runtime) -> tuple:
+    """The lab run (perfect links, 4 s) through ``wrapper`` (its argv[1]: ``pause_s``): (process, summary, log)."""
+    config = write_config(tmp_path, network=PERFECT, fleet_id=unique_fleet_id(), duration_s=4.0,
+                          runtime={"max_state_age_s": 2.0, **runtime})
+    log = tmp_path / "run.mcap"
+    proc = subprocess.run([sys.executable, "-c", wrapper, str(pause_s), "--config", str(config),
+                           "--log", str(log), "--json"], capture_output=True, text=True, timeout=90, cwd=tmp_path)
+    assert "Traceback" not in proc.stderr and proc.stdout.strip(), proc.stderr
+    return proc, json.loads(proc.stdout), log
+
+
+def _assert_fault_stop(proc, summary, log, reason: str, line: str) -> None:
+    """Exit 3 with ``line`` (a regular expression) last on stderr, ``reason`` in the summary and the
+    log's fault event, every robot's stop confirmed."""
+    assert proc.returncode == 3, proc.stderr
+    assert re.fullmatch("fleet-controller: error: " + line, proc.stderr.strip().splitlines()[-1]), proc.stderr
+    assert summary["stopped_by"] == reason
+    fault = event(read_messages(log), "fault")
+    assert fault["reason"] == reason and fault["phase"] == "running"
+    assert event(read_messages(log), "stops_confirmed")["confirmed"]
+
+
 @pytest.mark.process
 @pytest.mark.parametrize("pause_s, code", [(0.018, 3), (0.002, 0)])
 def test_a_controller_that_cannot_keep_up_stops_the_fleet_in_one_line(tmp_path, pause_s, code):
@@ -559,25 +581,14 @@ def test_a_controller_that_cannot_keep_up_stops_the_fleet_in_one_line(tmp_path, 
     naming its own lag (behind for max_state_age_s, 2 s here: the states it takes ever later are
     then about 1 s old, not yet robots not following); the log and summary say ``overloaded``.
     At 2 ms a sample, the same run keeps up to its end."""
-    config = write_config(tmp_path, network=PERFECT, fleet_id=unique_fleet_id(), duration_s=4.0,
-                          runtime={"max_state_age_s": 2.0})
-    log = tmp_path / "run.mcap"
-    proc = subprocess.run([sys.executable, "-c", _SLOW_CONTROLLER, str(pause_s), "--config", str(config),
-                           "--log", str(log), "--json"], capture_output=True, text=True, timeout=90, cwd=tmp_path)
-    assert proc.returncode == code, proc.stderr
-    assert "Traceback" not in proc.stderr
-    summary = json.loads(proc.stdout)
+    proc, summary, log = _run_wrapped(tmp_path, _SLOW_CONTROLLER, pause_s)
     assert summary == json.loads(summary_path_for(log).read_text())
     if code == 3:
-        last = proc.stderr.strip().splitlines()[-1]
-        assert re.fullmatch(r"fleet-controller: error: the controller cannot keep up with the samples of 3 robots: "
-                            r"behind for \d+\.\d s \(runtime\.max_state_age_s = 2 s\); every robot stopped",
-                            last), proc.stderr
-        assert summary["stopped_by"] == "overloaded"
-        fault = event(read_messages(log), "fault")
-        assert fault["reason"] == "overloaded" and fault["phase"] == "running"
-        assert event(read_messages(log), "stops_confirmed")["confirmed"]
+        _assert_fault_stop(proc, summary, log, "overloaded",
+                           r"the controller cannot keep up with the samples of 3 robots: "
+                           r"behind for \d+\.\d s \(runtime\.max_state_age_s = 2 s\); every robot stopped")
     else:
+        assert proc.returncode == 0, proc.stderr
         assert summary["stopped_by"] == "completed" and summary["ticks"] == 40
 
 
@@ -599,24 +610,13 @@ def test_a_controller_whose_loop_stalls_stops_the_fleet_in_one_line_naming_the_s
     when it runs again: every robot stopped, exit 3, one line naming the stall rather than an
     overload (``stalled``). A 1 s stall is missed ticks, and the run goes on to its end (``on_breach:
     continue``: a second without commands can take the lab's formation past a bound)."""
-    config = write_config(tmp_path, network=PERFECT, fleet_id=unique_fleet_id(), duration_s=4.0,
-                          runtime={"max_state_age_s": 2.0, "on_breach": "continue"})
-    log = tmp_path / "run.mcap"
-    proc = subprocess.run([sys.executable, "-c", _STALLING_CONTROLLER, str(pause_s), "--config", str(config),
-                           "--log", str(log), "--json"], capture_output=True, text=True, timeout=90, cwd=tmp_path)
-    assert proc.returncode == code, proc.stderr
-    assert "Traceback" not in proc.stderr
-    summary = json.loads(proc.stdout)
+    proc, summary, log = _run_wrapped(tmp_path, _STALLING_CONTROLLER, pause_s, on_breach="continue")
     if code == 3:
-        last = proc.stderr.strip().splitlines()[-1]
-        assert re.fullmatch(r"fleet-controller: error: the controller's loop stalled for 2\.\d s \(no CPU for it, or "
-                            r"blocked\): the states of its 3 robots are 2\.\d s old \(runtime\.max_state_age_s = 2 s\); "
-                            r"every robot stopped", last), proc.stderr
-        assert summary["stopped_by"] == "stalled"
-        fault = event(read_messages(log), "fault")
-        assert fault["reason"] == "stalled" and fault["phase"] == "running"
-        assert event(read_messages(log), "stops_confirmed")["confirmed"]
+        _assert_fault_stop(proc, summary, log, "stalled",
+                           r"the controller's loop stalled for 2\.\d s \(no CPU for it, or blocked\): the states "
+                           r"of its 3 robots are 2\.\d s old \(runtime\.max_state_age_s = 2 s\); every robot stopped")
     else:
+        assert proc.returncode == 0, proc.stderr
         assert summary["stopped_by"] == "completed" and summary["missed_ticks"] >= 9
 
 

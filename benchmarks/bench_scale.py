@@ -167,7 +167,7 @@ def run_realtime(n: int, duration: float, per_agent: int, workdir: Path, network
 
 
 #: ``--stall-dumps``: run the controller through ``stall_dump.py`` (its threads' stacks written to
-#: ``<run>.stalls.txt`` whenever its loop is quiet for 0.25 s)
+#: ``<run>.stalls.txt`` whenever its loop is quiet for 0.15 s)
 STALL_DUMPS = False
 
 
@@ -422,7 +422,7 @@ def main(argv=None) -> int:
     parser.add_argument("--keep", metavar="DIR", help="keep configs, logs and outputs in DIR")
     parser.add_argument("--json", metavar="FILE", help="write every number as JSON")
     parser.add_argument("--stall-dumps", action="store_true",
-                        help="write the controller's thread stacks whenever its loop is quiet for 0.25 s "
+                        help="write the controller's thread stacks whenever its loop is quiet for 0.15 s "
                              "(<run>.stalls.txt beside its log; see stall_dump.py)")
     args = parser.parse_args(argv)
     global STALL_DUMPS

@@ -12,8 +12,9 @@ from __future__ import annotations
 import faulthandler
 import sys
 
-#: A loop quiet for this long is dumped [s] (it ticks every 0.1 s and handles samples every few ms).
-STALL_S = 0.25
+#: A loop quiet for this long is dumped [s] (it ticks every 0.1 s and handles samples every few ms;
+#: the stalls seen beside busy processes were 0.24-0.95 s).
+STALL_S = 0.15
 
 
 def main() -> int:

@@ -613,8 +613,9 @@ def test_a_controller_whose_loop_stalls_stops_the_fleet_in_one_line_naming_the_s
     proc, summary, log = _run_wrapped(tmp_path, _STALLING_CONTROLLER, pause_s, on_breach="continue")
     if code == 3:
         _assert_fault_stop(proc, summary, log, "stalled",
-                           r"the controller's loop stalled for 2\.\d s \(no CPU for it, or blocked\): the states "
-                           r"of its 3 robots are 2\.\d s old \(runtime\.max_state_age_s = 2 s\); every robot stopped")
+                           r"the controller's loop stalled for 2\.\d s \(no CPU for it, blocked, or one step that "
+                           r"long\): the states of its 3 robots are 2\.\d s old \(runtime\.max_state_age_s = 2 s\); "
+                           r"every robot stopped")
     else:
         assert proc.returncode == 0, proc.stderr
         assert summary["stopped_by"] == "completed" and summary["missed_ticks"] >= 9

@@ -65,12 +65,13 @@ def test_a_controller_behind_its_samples_for_the_state_age_is_overloaded():
 
 def test_a_controller_behind_because_its_loop_did_not_run_is_stalled():
     """Behind for the state age because the loop did not look at its queues for most of it: the
-    line says the loop stalled (the machine's fault, not the fleet's size); looking every few
+    line says the loop stalled (not that the fleet is too big for it); looking every few
     ms but behind all the same is still an overload; under the limit, neither."""
     fault = overload_fault(1.04, 1.0, 100, stalled_s=0.95)
     assert fault.reason == STALLED == "stalled"
-    assert fault.message == ("the controller's loop stalled for 0.9 s (no CPU for it, or blocked): the states of "
-                             "its 100 robots are 1.0 s old (runtime.max_state_age_s = 1 s); every robot stopped")
+    assert fault.message == ("the controller's loop stalled for 0.9 s (no CPU for it, blocked, or one step that long): "
+                             "the states of its 100 robots are 1.0 s old (runtime.max_state_age_s = 1 s); every robot "
+                             "stopped")
     assert overload_fault(1.04, 1.0, 100, stalled_s=0.52).reason == STALLED
     assert overload_fault(1.04, 1.0, 100, stalled_s=0.51).reason == OVERLOADED
     assert overload_fault(0.99, 1.0, 100, stalled_s=0.99) is None

@@ -472,16 +472,17 @@ def overload_fault(backlog_s: float, max_state_age_s: float, robots: int, stalle
     completes every tick, was stopped once in three seeds.
 
     ``stalled_s``: the longest the loop went without looking at its queues meanwhile. When that
-    is most of the backlog the loop did not run at all (its process got no CPU, or was blocked:
-    seen for 0.95 s beside two busy processes, the agents reporting on time throughout), and the
-    fault says so (``stalled``): the remedy is the machine, not a smaller fleet."""
+    is most of the backlog the loop did not come round at all (its process got no CPU, was
+    blocked, or one step of it took that long: seen for 0.95 s beside two busy processes, the
+    agents reporting on time throughout; a 0.63 s one was a delay fit), and the fault says so
+    (``stalled``) rather than blame the fleet's size."""
     if not backlog_s > max_state_age_s:
         return None
     limit = f"runtime.max_state_age_s = {max_state_age_s:g} s"
     if stalled_s >= 0.5 * backlog_s:
-        return Fault(STALLED, f"the controller's loop stalled for {stalled_s:.1f} s (no CPU for it, or blocked): "
-                              f"the states of its {robots} robots are {backlog_s:.1f} s old ({limit}); "
-                              "every robot stopped")
+        return Fault(STALLED, f"the controller's loop stalled for {stalled_s:.1f} s (no CPU for it, blocked, or one "
+                              f"step that long): the states of its {robots} robots are {backlog_s:.1f} s old "
+                              f"({limit}); every robot stopped")
     return Fault(OVERLOADED, f"the controller cannot keep up with the samples of {robots} robots: behind for "
                              f"{backlog_s:.1f} s ({limit}); every robot stopped")
 

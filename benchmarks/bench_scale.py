@@ -53,6 +53,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from _timing import median_wall  # noqa: E402
+from stall_dump import STALL_S  # noqa: E402
 
 from fleet.config import parse_config  # noqa: E402
 from fleet.control.formation import FormationController  # noqa: E402
@@ -167,7 +168,7 @@ def run_realtime(n: int, duration: float, per_agent: int, workdir: Path, network
 
 
 #: ``--stall-dumps``: run the controller through ``stall_dump.py`` (its threads' stacks written to
-#: ``<run>.stalls.txt`` whenever its loop is quiet for 0.15 s)
+#: ``<run>.stalls.txt`` whenever its loop is quiet for ``stall_dump.STALL_S``)
 STALL_DUMPS = False
 
 
@@ -422,7 +423,7 @@ def main(argv=None) -> int:
     parser.add_argument("--keep", metavar="DIR", help="keep configs, logs and outputs in DIR")
     parser.add_argument("--json", metavar="FILE", help="write every number as JSON")
     parser.add_argument("--stall-dumps", action="store_true",
-                        help="write the controller's thread stacks whenever its loop is quiet for 0.15 s "
+                        help=f"write the controller's thread stacks whenever its loop is quiet for {STALL_S:g} s "
                              "(<run>.stalls.txt beside its log; see stall_dump.py)")
     args = parser.parse_args(argv)
     global STALL_DUMPS

@@ -310,9 +310,9 @@ class ChannelQueue:
 
     def stalled_s(self, now: float) -> float:
         """The longest the loop went without looking at its channels since it last emptied them
-        [s] (``now`` counts as a look): a loop that fell behind because it did not run -- its
-        process got no CPU, or was blocked -- rather than because it runs too slowly for its
-        samples, which it looks at every few milliseconds."""
+        [s] (``now`` counts as a look): a loop that fell behind because it did not come round --
+        its process got no CPU, was blocked, or one step took that long -- rather than because it
+        runs too slowly for its samples, which it looks at every few milliseconds."""
         gap = 0.0 if self._looked_t is None else max(now - self._looked_t, 0.0)
         return max(self._longest_gap, gap)
 

@@ -422,27 +422,37 @@ def _gl_segment(th, v0, av, w0, aw, dt):
 
 
 def _gl_kernel(th, v0, av, w0, aw, dt):
-    """:func:`_gl_segment` for arrays of one shape."""
+    """:func:`_gl_segment` for arrays of one shape.
+
+    Panel k is computed only for the elements that have more than k panels: an element past
+    its own panels would add exact zeros, so each sum is the same, and a search whose one
+    segment turns a long way costs that segment's panels, not that many over every row."""
+    shape = th.shape
+    th, v0, av, w0, aw, dt = (np.ravel(a) for a in (th, v0, av, w0, aw, dt))
     span = np.abs(w0) * dt + 0.5 * np.abs(aw) * dt * dt
     panels = (span / PANEL_DTHETA).astype(np.int64) + 1
     h = dt / panels
-    # the running sums of x and y stacked: (2, ..., 1 + nodes), the first column the sum so far
-    terms = np.zeros((2, *th.shape, 1 + _GL_U.size))
-    hc, v0c, avc, w0c, awc, thc = h[..., None], v0[..., None], av[..., None], w0[..., None], aw[..., None], th[..., None]
+    # the running sums of x and y stacked: (2, n, 1 + nodes), the first column the sum so far
+    terms = np.zeros((2, th.size, 1 + _GL_U.size))
+    rows = None  # the elements with a panel k (None: all of them)
+    hc, v0c, avc, w0c, awc, thc = h[:, None], v0[:, None], av[:, None], w0[:, None], aw[:, None], th[:, None]
     for k in range(int(panels.max()) if panels.size else 0):
+        if k:
+            more = panels > k
+            if rows is None or np.count_nonzero(more) < rows.size:
+                rows = np.flatnonzero(more)
+                hc, v0c, avc, w0c, awc, thc = (a[rows, None] for a in (h, v0, av, w0, aw, th))
         s = k * hc + _GL_U * hc
         vv = _GL_W * (v0c + avc * s)
         tt = thc + (w0c + 0.5 * awc * s) * s
-        cx, cy = vv * np.cos(tt), vv * np.sin(tt)
-        if k:  # a row past its own panels adds exact zeros
-            outside = (k >= panels)[..., None]
-            cx = np.where(outside, 0.0, cx)
-            cy = np.where(outside, 0.0, cy)
-        terms[0, ..., 1:] = cx
-        terms[1, ..., 1:] = cy
+        part = terms if rows is None else terms[:, rows]
+        part[0, :, 1:] = vv * np.cos(tt)
+        part[1, :, 1:] = vv * np.sin(tt)
         # in node order, as one robot sums them: accumulate adds left to right, one term at a time
-        terms[..., 0] = np.add.accumulate(terms, axis=-1)[..., -1]
-    return terms[0, ..., 0] * h, terms[1, ..., 0] * h
+        part[..., 0] = np.add.accumulate(part, axis=-1)[..., -1]
+        if rows is not None:
+            terms[:, rows] = part
+    return (terms[0, :, 0] * h).reshape(shape), (terms[1, :, 0] * h).reshape(shape)
 
 
 def _segment(th, v0, av, w0, aw, dt):

@@ -234,6 +234,26 @@ def test_exact_arc_agrees_with_quadrature():
                     rtol=0, atol=1e-12)
 
 
+def test_quadrature_of_each_segment_ignores_the_others_panels():
+    # one long turning ramp among short ones: every element's sum is the one it has alone, to
+    # the bit (the kernel runs a panel only on the elements that have it), in any array shape
+    rng = np.random.default_rng(3)
+    n = 40
+    th, v0, w0 = rng.uniform(-3, 3, n), rng.uniform(-0.7, 0.7, n), rng.uniform(-2.0, 2.0, n)
+    av, aw = rng.choice([0.0, 0.3, -0.5], n), rng.choice([0.0, 1.0, -2.0], n)
+    dt = rng.uniform(0.01, 0.3, n)
+    dt[[5, 17]] = [25.0, 4.0]  # dozens of panels, and a handful
+    gx, gy = fw._gl_segment(th, v0, av, w0, aw, dt)
+    alone = np.array([fw._gl_segment(*(a[k] for a in (th, v0, av, w0, aw, dt))) for k in range(n)])
+    assert np.array_equal(gx, alone[:, 0]) and np.array_equal(gy, alone[:, 1])
+    bx, by = fw._gl_segment(th.reshape(4, 10), v0.reshape(4, 10), av.reshape(4, 10), w0.reshape(4, 10),
+                            aw.reshape(4, 10), dt.reshape(4, 10))
+    assert np.array_equal(bx.ravel(), gx) and np.array_equal(by.ravel(), gy)
+    # and the long one is integrated, not cut at the others' panel count
+    straight = fw._segment(th[5], v0[5], 0.0, w0[5], 0.0, dt[5])
+    assert_allclose(fw._gl_segment(th[5], v0[5], 0.0, w0[5], 0.0, dt[5]), straight, rtol=0, atol=1e-9)
+
+
 def _random_commands(seed, n=40):
     rng = np.random.default_rng(seed)
     times = np.cumsum(rng.uniform(0.05, 1.5, n))

@@ -102,6 +102,30 @@ def test_aligner_fed_in_pieces_equals_the_whole_run():
     assert np.all(np.abs(np.diff(np.unwrap(poses[:, 0, 2]))) < 0.5)
 
 
+def test_aligned_poses_are_each_robots_own_interpolation():
+    # the reference, robot by robot: numpy's interp of its unwrapped reports at the grid times
+    # (held at the ends), to the bit; robots report on their own phases, two robots share a
+    # stamp and one reports the same instant twice
+    rng = np.random.default_rng(4)
+    robots = (3, 7, 8, 11, 20)
+    samples = _reports(rng, robots, 6.0)
+    samples[8] = [(s, x + 1.0, y, th) for s, x, y, th in samples[7]]  # robot 7's stamps
+    twice = samples[11][20]
+    samples[11].insert(21, (twice[0], twice[1] + 0.5, twice[2], twice[3]))
+    t0, t_end = 0.23, 5.95
+    traj = truth_trajectory(robots, samples, t0, t_end)
+    for k, rid in enumerate(robots):
+        a = np.array(samples[rid])
+        theta = np.unwrap(a[:, 3])
+        for c, values in enumerate((a[:, 1], a[:, 2], theta)):
+            ref = np.interp(traj.t + t0, a[:, 0], values)
+            if c == 2:
+                ref = np.angle(np.exp(1j * ref))
+                assert np.allclose(traj.poses[:, k, c], ref, rtol=0, atol=1e-12)
+            else:
+                assert np.array_equal(traj.poses[:, k, c], ref)
+
+
 def test_grid_times_merge_only_where_they_crowd():
     rng = np.random.default_rng(1)
     sparse = _reports(rng, (1, 2, 3), 5.0, phases=(0.01, 0.04, 0.07))  # 30 ms apart: nothing merges
@@ -153,10 +177,10 @@ def test_digest_memory_does_not_grow_with_the_run(lab):
     digest = long.digest
     # during the run (before the summary's final reduction): one second of reports at most
     assert digest.reducer.samples > 500
-    assert all(len(rows) <= 12 for rows in digest.aligner._rows)
+    assert digest.aligner.held().max() <= 12
     assert len(digest._pending_stamps) <= 3 * 12
     stats = long.summary()["link"]
-    assert all(len(rows) <= 12 for rows in digest.aligner._rows)
+    assert digest.aligner.held().max() <= 12
     assert len(digest._pending_stamps) == 0
     t0, t_end = digest.window()
     for rid in lab.robot_ids:

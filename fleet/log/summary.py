@@ -21,6 +21,7 @@ work stays proportional to the run's length, not to its robots squared.
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -361,6 +362,9 @@ def summarize(
     return reducer.result(name, mode, compute_s, extra)
 
 
+_NO_REPORT = -math.inf  # a robot's newest stamp before its first report
+
+
 class TruthAligner:
     """The robots' ground-truth reports, aligned onto one time grid as they arrive.
 
@@ -370,15 +374,26 @@ class TruthAligner:
     poses)`` that every robot's reports already cover; :meth:`finish` the rest, up to t_end
     (poses held at the ends). Memory: the reports not yet behind the grid (about one report
     period of every robot), whatever the run's length.
+
+    The reports wait in one flat buffer (robot row, stamp, x, y, unwrapped theta), and a block
+    interpolates every robot at once: no per-robot arrays or calls but one ``searchsorted`` each
+    (a per-robot ``np.interp`` of each coordinate cost 40 ms a second at 1,000 robots). The
+    interpolation is ``np.interp``'s, to the bit.
     """
+
+    _WIDTH = 5  # values per buffered report
 
     def __init__(self, robot_ids: Sequence[int], min_step_s: float = MIN_GRID_STEP_S) -> None:
         self.robot_ids = tuple(robot_ids)
         self._index = {rid: k for k, rid in enumerate(self.robot_ids)}
         self.min_step = float(min_step_s)
-        self._rows: list[list[tuple[float, float, float, float]]] = [[] for _ in self.robot_ids]
-        self._unwrap = [0.0] * len(self.robot_ids)  # heading offset (multiples of 2 pi) per robot
-        self._prev_theta: list[float | None] = [None] * len(self.robot_ids)
+        self._buf = array("d")  # the reports not yet behind the grid, _WIDTH values each
+        self._put = self._buf.extend
+        n = len(self.robot_ids)
+        self._last = [_NO_REPORT] * n  # each robot's newest stamp
+        self._missing = n  # robots without any report
+        self._unwrap = [0.0] * n  # heading offset (multiples of 2 pi) per robot
+        self._prev_theta: list[float | None] = [None] * n
         self.t0: float | None = None
         self.t_end: float | None = None
         self._emitted: float | None = None  # last grid time handed out
@@ -387,15 +402,19 @@ class TruthAligner:
         k = self._index.get(robot_id)
         if k is None:
             return
-        rows = self._rows[k]
-        if rows and stamp < rows[-1][0]:
+        last = self._last[k]
+        if stamp < last:
             return  # out of order (a log's reordered copy): the grid is built from time-ordered reports
+        self._last[k] = stamp
         prev = self._prev_theta[k]
-        if prev is not None:  # unwrap the heading, as numpy.unwrap would over the whole series
+        if prev is None:
+            self._missing -= 1
+        else:  # unwrap the heading, as numpy.unwrap would over the whole series
             jump = theta - prev
-            self._unwrap[k] -= 2.0 * math.pi * round(jump / (2.0 * math.pi)) if abs(jump) > math.pi else 0.0
+            if jump > math.pi or jump < -math.pi:
+                self._unwrap[k] -= 2.0 * math.pi * round(jump / (2.0 * math.pi))
         self._prev_theta[k] = theta
-        rows.append((stamp, x, y, theta + self._unwrap[k]))
+        self._put((k, stamp, x, y, theta + self._unwrap[k]))
 
     def start(self, t0: float) -> None:
         self.t0 = float(t0)
@@ -403,12 +422,17 @@ class TruthAligner:
     def end(self, t_end: float) -> None:
         self.t_end = float(t_end)
 
+    def held(self) -> np.ndarray:
+        """Reports held per robot (config order): what the aligner's memory grows with."""
+        rows = np.frombuffer(self._buf, float)[::self._WIDTH].astype(np.int64)
+        return np.bincount(rows, minlength=len(self.robot_ids))
+
     def ready(self, until: float | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """Blocks whose grid times every robot's reports already reach (and at most ``until``
         and t_end)."""
-        if self.t0 is None or any(not rows for rows in self._rows):
+        if self.t0 is None or self._missing:
             return
-        frontier = min(rows[-1][0] for rows in self._rows)
+        frontier = min(self._last)
         for limit in (until, self.t_end):
             if limit is not None:
                 frontier = min(frontier, limit)
@@ -424,19 +448,23 @@ class TruthAligner:
         ValueError
             Some robot has no ground truth at all.
         """
-        for rid, rows in zip(self.robot_ids, self._rows):
-            if not rows:
+        for rid, last in zip(self.robot_ids, self._last):
+            if last == _NO_REPORT:
                 raise ValueError(f"no ground truth recorded for robot {rid}")
         if self.t0 is None:
             return
-        end = self.t_end if self.t_end is not None else max(rows[-1][0] for rows in self._rows)
+        end = self.t_end if self.t_end is not None else max(self._last)
         yield from self._emit(end, final=True)
 
     def _emit(self, until: float, final: bool) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         t0 = self.t0
         lo = t0 if self._emitted is None else self._emitted
-        stamps = [np.array([r[0] for r in rows]) for rows in self._rows]
-        cand = np.concatenate([s[(s > lo) & (s <= until)] for s in stamps] + [np.array([t0, until] if final else [t0])])
+        data = np.frombuffer(self._buf, float).reshape(-1, self._WIDTH)
+        # every robot's reports together, in time order (each robot's arrive in time order)
+        data = data[np.argsort(data[:, 0], kind="stable")]
+        row = data[:, 0].astype(np.int64)
+        stamps = data[:, 1]
+        cand = np.concatenate((stamps[(stamps > lo) & (stamps <= until)], [t0, until] if final else [t0]))
         grid = np.unique(cand[(cand >= t0) & (cand <= until)])
         if self._emitted is not None:
             grid = grid[grid > self._emitted]
@@ -445,16 +473,31 @@ class TruthAligner:
         grid = self._merge(grid, keep_last=final)
         if grid.size == 0:
             return
-        poses = np.empty((grid.size, len(self.robot_ids), 3))
-        for k, rows in enumerate(self._rows):
-            a = np.array(rows, float)
-            for c in range(3):
-                poses[:, k, c] = np.interp(grid, a[:, 0], a[:, c + 1])
+        n = len(self.robot_ids)
+        counts = np.bincount(row, minlength=n)
+        starts = np.cumsum(counts) - counts
+        # j[i, k]: robot k's last report at or before grid[i] (-1: none), as np.interp finds it
+        j = np.empty((grid.size, n), np.int64)
+        bounds = np.concatenate((starts, [stamps.size])).tolist()
+        for k in range(n):
+            j[:, k] = np.searchsorted(stamps[bounds[k]:bounds[k + 1]], grid, side="right")
+        j -= 1
+        last = counts - 1
+        at = np.minimum(np.maximum(j, 0), last)
+        i0 = starts + at
+        i1 = starts + np.minimum(at + 1, last)
+        x0, x1 = stamps[i0], stamps[i1]
+        g = grid[:, None]
+        between = (j >= 0) & (j < last) & (x0 != g)  # else np.interp takes the report itself
+        y0, y1 = data[i0, 2:], data[i1, 2:]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            slope = (y1 - y0) / (x1 - x0)[..., None]
+            poses = np.where(between[..., None], slope * (g - x0)[..., None] + y0, y0)
         poses[:, :, 2] = wrap_angle(poses[:, :, 2])
         self._emitted = float(grid[-1])
-        for k, rows in enumerate(self._rows):  # keep the last report at or before the grid's end
-            i = int(np.searchsorted(stamps[k], self._emitted, side="right"))
-            del rows[:max(i - 1, 0)]
+        # keep each robot's last report at or before the grid's end, and every later one
+        keep = np.arange(stamps.size) - starts[row] >= np.maximum(j[-1], 0)[row]
+        self._buf[:] = array("d", data[keep].tobytes())  # the same buffer: self._put extends it
         yield grid - t0, poses
 
     def _merge(self, grid: np.ndarray, keep_last: bool) -> np.ndarray:

@@ -170,8 +170,12 @@ class Event:
 
 
 def finite_list(a) -> list:
-    """A float array as a JSON list, non-finite values as None."""
-    return [x if math.isfinite(x) else None for x in np.asarray(a, float).tolist()]
+    """A float array as a JSON list, non-finite values as None (a tick's record of 1,000
+    robots holds some 20,000 floats: the common all-finite array is one ``tolist``)."""
+    a = np.asarray(a, float)
+    if np.isfinite(a).all():
+        return a.tolist()
+    return [x if math.isfinite(x) else None for x in a.tolist()]
 
 
 def breach_flags(out: ControlOutput, edge_margin: np.ndarray, angle_margin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -220,7 +224,7 @@ def diagnostics_record(*, t: float, t_run: float, tick: int, lateness_s: float, 
         "theta_bound": (finite_list(ppc.theta_max * ppc.beta_theta(t_run)) if controller.law.heading_envelope
                         else [None] * len(law.theta_error)),
         "edge_margin": finite_list(edge_margin), "angle_margin": finite_list(angle_margin),
-        "state_ages": finite_list(state_ages), "cmd_lag": [int(x) for x in cmd_lag],
+        "state_ages": finite_list(state_ages), "cmd_lag": np.asarray(cmd_lag, np.int64).tolist(),
         "edge_breach": np.asarray(edge_breach, bool).tolist(),
         "angle_breach": np.asarray(angle_breach, bool).tolist(),
         "lost": list(lost), "stale_edges": list(stale_edges),

@@ -537,14 +537,16 @@ def test_the_niceness_is_set_before_the_agents_start_and_they_inherit_it():
 
 # --------------------------------------------------------------------------- an overloaded controller
 
-#: fleet-controller with every sample's handling made ``pause`` seconds slower (argv[1]): a
-#: controller on a machine too slow for its fleet, without needing that machine. Its queue hands
-#: out slices of 8 samples, not 256: at 18 ms a sample a full slice would hold the loop for 4.6 s,
-#: where a real one takes a few ms.
+#: fleet-controller with the handling of every state, truth and link batch made ``pause`` seconds
+#: slower (argv[1]) once the run has started: a controller on a machine too slow for its fleet,
+#: without needing that machine (slow from the first sample, it would never catch up before its
+#: start: tests/test_following.py). Its queue hands out slices of 8 samples, not 256: at 18 ms a
+#: sample a full slice would hold the loop for 4.6 s, where a real one takes a few ms.
 _SLOW_CONTROLLER = (
     "import sys, time; import fleet.run.loop as loop; import fleet.net.transport as transport; "
-    "handle = loop.ControlLoop.handle; pause = float(sys.argv.pop(1)); "
-    "loop.ControlLoop.handle = lambda self, item: (time.sleep(pause), handle(self, item))[1]; "
+    "handle = loop.ControlLoop._handle_data; pause = float(sys.argv.pop(1)); "
+    "loop.ControlLoop._handle_data = lambda self, items: "
+    "(time.sleep(pause * len(items)) if self.phase == 'running' else None, handle(self, items))[1]; "
     "capacity, poll_s, _ = transport.ChannelQueue.__init__.__defaults__; "
     "transport.ChannelQueue.__init__.__defaults__ = (capacity, poll_s, 8); "
     "from fleet.cli.controller import main; sys.exit(main(sys.argv[1:]))"

@@ -10,6 +10,7 @@ controller between two times, as a frozen agent's do, or come back naming anothe
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from conftest import REPO
 from fleet.config import load_config
 from fleet.log.digest import RunDigest
 from fleet.net import wire
+from fleet.net.samples import LocalQueue
 from fleet.run.core import ControllerCore
 from fleet.run.loop import ControlLoop, LoopSettings
 from fleet.run.protocol import (
@@ -335,3 +337,65 @@ def test_a_delivery_of_a_command_not_sent_counts_for_nothing():
         account.on_command(seq, 0.1 * seq)
     account.on_events([{"t": 0.1 * s, "event": "delayed", "seq": s, "delay": 0.0} for s in (1, 2, 10_000, 10_001)])
     assert (account.sent, account.delivered, account.delivery_ratio) == (3, 2, pytest.approx(2 / 3))
+
+
+# ------------------------------------------------------------------ the start rule: caught up
+
+
+class BehindQueue(LocalQueue):
+    """A controller behind its samples: each one reaches the loop ``lag_s`` after it arrived
+    (the loop has no CPU for it, as while its agents start) until ``t_caught_up``; its backlog is
+    the oldest sample's wait, as the real queues report it."""
+
+    def __init__(self, clock, lag_s, t_caught_up):
+        super().__init__()
+        self.clock, self.lag_s, self.t_caught_up = clock, lag_s, t_caught_up
+
+    def _visible(self):
+        now = self.clock.t
+        lag = self.lag_s if now < self.t_caught_up else 0.0
+        return sum(1 for item in self._q if item.t + lag <= now)
+
+    def __len__(self):
+        return self._visible()
+
+    def drain(self):
+        return [self._q.popleft() for _ in range(self._visible())]
+
+    def backlog_s(self, now):
+        return max(now - self._q[0].t, 0.0) if self._q else 0.0
+
+
+def start_after_backlog(lag_s, t_caught_up, startup_timeout_s=5.0):
+    config = load_config(REPO / "configs" / "lab.yaml").with_overrides(network=PERFECT)
+    agents = build_core(config, config.robot_ids, [0.0] * 3)
+    world = SimFleet(config.fleet_id, agents)
+    clock = VirtualClock(world, 0.0)
+    world.samples = BehindQueue(clock, lag_s, t_caught_up)
+    sink = Events(RunDigest(config.fleet_id, config.control, config.controller.law))
+    settings = LoopSettings(rate_hz=10.0, n_ticks=tick_count(1.0, 10.0), startup_timeout_s=startup_timeout_s,
+                            start_delay_s=START_PHASE / 10.0)
+    loop = ControlLoop(ControllerCore(config.control, None, VIRTUAL_CTL), settings, world, clock, sink, EDGES)
+    return loop.run(), sink
+
+
+def test_the_run_starts_once_the_controller_has_caught_up_with_its_samples():
+    # every robot's state is in at about 0.5 s, but the queue is 0.5 s behind until 2 s: the
+    # schedule starts after that (a period's backlog at most), on states that are fresh
+    outcome, sink = start_after_backlog(lag_s=0.5, t_caught_up=2.0)
+    (t0, start), = sink.named("start")
+    assert outcome.reason == "completed" and 2.0 <= t0 <= 2.0 + 0.1 + START_PHASE / 10.0 + 1e-9
+    # the same fleet, its queue never behind: it starts as soon as every robot has a state
+    outcome, sink = start_after_backlog(lag_s=0.0, t_caught_up=0.0)
+    (t0, _), = sink.named("start")
+    assert outcome.reason == "completed" and t0 <= 0.1 + START_PHASE / 10.0 + 1e-9
+
+
+def test_a_controller_that_never_catches_up_before_the_startup_timeout_never_starts():
+    outcome, sink = start_after_backlog(lag_s=0.5, t_caught_up=math.inf, startup_timeout_s=3.0)
+    assert outcome.reason == "startup" and not sink.named("start")
+    # behind by the oldest waiting sample's age: 0.4-0.5 s, as the samples come on the report cycle
+    assert re.fullmatch(r"the controller cannot keep up with the samples of 3 robots: every robot came up, but "
+                        r"its queue was 0\.[45] s behind at runtime\.startup_timeout_s = 3 s", outcome.fault.message)
+    (_, fault), = sink.named("fault")
+    assert fault["reason"] == "startup"

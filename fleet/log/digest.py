@@ -130,22 +130,32 @@ class RunDigest:
                 account.on_command(command.seq, command.stamp)
 
     def received(self, item: Received) -> None:
-        where = self._topics.get(item.key)
-        if where is None:
-            return
-        rid, leaf = where
-        message = item.message
-        try:
-            if leaf == wire.STATE:  # only its stamp counts here (the controller validated the state)
-                self.on_state(rid, message.stamp if message is not None else stamp_of(item.payload, math.nan))
-            elif leaf == wire.TRUTH:
-                tr = message if message is not None else wire.decode_truth(item.payload)
-                self.on_truth(rid, tr.stamp, tr.x, tr.y, tr.theta)
-            elif leaf == wire.LINK:
-                batch = message if message is not None else wire.decode_link_batch(item.payload)
-                self.on_link(rid, batch["events"])
-        except WireError:
-            self.undecodable += 1
+        self.received_many([item])
+
+    def received_many(self, items: list[Received]) -> None:
+        """:meth:`received` of each sample, in order."""
+        topics = self._topics
+        state, truth, link = wire.STATE, wire.TRUTH, wire.LINK
+        on_state, on_link = self.on_state, self.on_link
+        add_truth = self.aligner.add if self.ground_truth else None
+        for item in items:
+            where = topics.get(item.key)
+            if where is None:
+                continue
+            rid, leaf = where
+            message = item.message
+            try:
+                if leaf == state:  # only its stamp counts here (the controller validated the state)
+                    on_state(rid, message.stamp if message is not None else stamp_of(item.payload, math.nan))
+                elif leaf == truth:
+                    tr = message if message is not None else wire.decode_truth(item.payload)
+                    if add_truth is not None:
+                        add_truth(rid, tr.stamp, tr.x, tr.y, tr.theta)
+                elif leaf == link:
+                    batch = message if message is not None else wire.decode_link_batch(item.payload)
+                    on_link(rid, batch["events"])
+            except WireError:
+                self.undecodable += 1
 
     # the records, decoded (a log reader decodes each payload once and hands it here)
     def on_command(self, robot_id: int, seq: int, stamp: float) -> None:

@@ -22,7 +22,7 @@ from fleet.log.mcapwrite import LogWriteError
 from fleet.log.recorder import McapRecorder
 from fleet.log.summary import json_ready
 from fleet.net import wire
-from fleet.net.samples import Received
+from fleet.net.samples import Received, received_many_of
 from fleet.run.protocol import Fault
 
 __all__ = ["McapRunLog", "Tee", "LOG_FAULT", "describe_log_error"]
@@ -93,23 +93,34 @@ class McapRunLog:
 
     def received(self, item: Received) -> None:
         """A state, link batch or truth sample, at its receive time, published at its stamp."""
-        if item.key not in self.topics:
-            self.unrecorded += 1
+        self.received_many([item])
+
+    def received_many(self, items: list[Received]) -> None:
+        """:meth:`received` of each sample, in order, in one write."""
+        topics = self.topics
+        rows = []
+        for item in items:
+            key = item.key
+            if key not in topics:
+                self.unrecorded += 1
+                continue
+            message = item.message  # decoded once by the loop (or in process): its stamp, not a second decode
+            if message is None:
+                stamp = stamp_of(item.payload, item.t)
+            else:
+                stamp = message["stamp"] if type(message) is dict else message.stamp
+                if not 0.0 <= stamp < 1e12:  # the rule of stamp_of: a usable publish time, else the receive time
+                    stamp = item.t
+            rows.append((key, item.payload, item.t, stamp))
+        if not rows:
             return
         if self.fault is not None:
-            self.dropped += 1
+            self.dropped += len(rows)
             return
-        message = item.message  # decoded once by the loop (or in process): its stamp, not a second decode
-        if message is None:
-            stamp = stamp_of(item.payload, item.t)
-        else:
-            stamp = message["stamp"] if isinstance(message, dict) else message.stamp
-            if not 0.0 <= stamp < 1e12:  # the rule of stamp_of: a usable publish time, else the receive time
-                stamp = item.t
         try:
-            self.recorder.write(item.key, item.payload, item.t, stamp)
+            self.recorder.write_many(rows)
         except LogWriteError as exc:
-            self._failed(exc, 1)
+            self._failed(exc, len(rows))
 
     def estop(self, payload: bytes, t: float) -> None:
         self._write(self.estop_topic, payload, t)
@@ -169,6 +180,7 @@ class Tee:
 
     def __init__(self, *sinks) -> None:
         self.sinks = sinks
+        self._received_many = [received_many_of(s) for s in sinks]
 
     def commands(self, stamp: float, sent) -> None:
         for s in self.sinks:
@@ -177,6 +189,10 @@ class Tee:
     def received(self, item: Received) -> None:
         for s in self.sinks:
             s.received(item)
+
+    def received_many(self, items: list[Received]) -> None:
+        for many in self._received_many:
+            many(items)
 
     def estop(self, payload: bytes, t: float) -> None:
         for s in self.sinks:

@@ -14,10 +14,11 @@ import gc
 import signal
 import threading
 import time
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
-__all__ = ["Clock", "WallClock", "Received", "SampleQueue", "LocalQueue", "StopFlag", "STOP_SIGNALS", "stop_on_signals",
-           "streaming_gc"]
+__all__ = ["Clock", "WallClock", "Received", "received_many_of", "SampleQueue", "LocalQueue", "StopFlag", "STOP_SIGNALS",
+           "stop_on_signals", "streaming_gc"]
 
 #: The signals that stop a run (or a sweep) cleanly.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -131,6 +132,21 @@ class WallClock:
         return rest
 
 
+def received_many_of(sink: Any) -> Callable[[list[Received]], None]:
+    """``sink.received_many`` (a batch of samples, in order), or, for a sink whose class has none
+    (a test's, or one written for :func:`fleet.run.virtual.run_virtual`), ``sink.received`` of
+    each sample in turn."""
+    if getattr(type(sink), "received_many", None) is not None:
+        return sink.received_many
+    received = sink.received
+
+    def each(items: list[Received]) -> None:
+        for item in items:
+            received(item)
+
+    return each
+
+
 class SampleQueue:
     """A bounded queue fed by Zenoh subscriber callbacks and drained by one loop.
 
@@ -200,6 +216,14 @@ class SampleQueue:
     def __len__(self) -> int:
         return len(self._items)
 
+    def backlog_s(self, now: float) -> float:
+        """How long the oldest queued sample has waited [s] (0 when none waits)."""
+        items = self._items
+        try:
+            return max(now - items[0].t, 0.0)
+        except IndexError:
+            return 0.0
+
 
 class LocalQueue:
     """The :class:`SampleQueue` interface for one thread (a virtual-time run): a deque, no locks."""
@@ -221,6 +245,10 @@ class LocalQueue:
 
     def __len__(self) -> int:
         return len(self._q)
+
+    def backlog_s(self, now: float) -> float:
+        """0: a virtual world hands the loop only what is due, and the loop takes it all."""
+        return 0.0
 
 
 class StopFlag:

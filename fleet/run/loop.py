@@ -43,11 +43,12 @@ from fleet.control.formation import ControlOutput, FormationController
 from fleet.errors import FleetError
 from fleet.idlist import format_id_list
 from fleet.net import wire
-from fleet.net.samples import Clock, Received, SampleQueue, StopFlag
+from fleet.net.samples import Clock, Received, SampleQueue, StopFlag, received_many_of
 from fleet.run.core import ControllerCore
 from fleet.run.protocol import (
     DEFAULT_STOP_TIMEOUT_S,
     LINGER_S,
+    START_BACKLOG_PERIODS,
     STOP_ROUNDS,
     BreachPolicy,
     BreachTracker,
@@ -60,6 +61,7 @@ from fleet.run.protocol import (
     breach_flags,
     diagnostics_record,
     not_following,
+    startup_backlog_problem,
 )
 
 __all__ = ["TAG_ALIVE", "TAG_GONE", "MAX_WAIT_S", "MAX_REJECT_EVENTS", "Transport", "RunSink", "LoopSettings",
@@ -100,6 +102,10 @@ class RunSink(Protocol):
         every one stamped ``stamp`` [s]."""
         ...
     def received(self, item: Received) -> None: ...
+    def received_many(self, items: list[Received]) -> None:
+        """:meth:`received` of each, in order (optional: the loop calls ``received`` of each
+        sample of a sink without it, :func:`fleet.net.samples.received_many_of`)."""
+        ...
     def estop(self, payload: bytes, t: float) -> None: ...
     def tick(self, record: TickRecord) -> None: ...
     def event(self, t: float, name: str, **fields: Any) -> None: ...
@@ -247,6 +253,7 @@ class ControlLoop:
         self.transport = transport
         self.clock = clock
         self.sink = sink
+        self._received_many = received_many_of(sink)
         self.stop = stop if stop is not None else StopFlag()
         self.observers = list(observers)
         self.startup_check = startup_check
@@ -318,12 +325,16 @@ class ControlLoop:
     # ------------------------------------------------------------------ start-up
 
     def wait_for_fleet(self) -> LoopOutcome | None:
-        """Wait until every robot is alive with a state; a :class:`LoopOutcome` if it never is."""
+        """Wait until every robot is alive with a state and the samples are handled as they come
+        (the queue emptied within :data:`START_BACKLOG_PERIODS` periods); a :class:`LoopOutcome`
+        if that does not happen within ``startup_timeout_s``."""
         clock = self.clock
         timeout = self.settings.startup_timeout_s
         deadline = clock.now() + timeout
         next_check = -math.inf
-        while not self.monitor.ready:
+        samples = self.transport.samples
+        behind_limit = START_BACKLOG_PERIODS / self.settings.rate_hz
+        while not (self.monitor.ready and samples.backlog_s(clock.now()) <= behind_limit):
             if self.stop:
                 self.sink.event(clock.now(), "stop", reason=self.stop.reason, ticks=0)
                 return LoopOutcome(self.stop.reason, None, None, None, 0, 0)
@@ -336,7 +347,8 @@ class ControlLoop:
                 next_check = now + MAX_WAIT_S
             now = clock.now()
             if problem is None and now >= deadline:
-                problem = self.monitor.startup_problem(timeout)
+                problem = (startup_backlog_problem(samples.backlog_s(now), self.core.n, timeout) if self.monitor.ready
+                           else self.monitor.startup_problem(timeout))
             if problem is not None:
                 self.fault = Fault("startup", problem)
                 self.sink.event(now, "fault", reason="startup", message=problem)
@@ -496,8 +508,36 @@ class ControlLoop:
     # ------------------------------------------------------------------ samples
 
     def handle_all(self, items: list[Received]) -> None:
+        """Handle a batch of samples in order: each run of states, truths and link batches at
+        once (decoded, then recorded in one call to the sink, then the states to the
+        controller), the others one by one between them."""
+        data: list[Received] = []
         for item in items:
-            self.handle(item)
+            if item.tag in _DECODERS:
+                data.append(item)
+            else:
+                if data:
+                    self._handle_data(data)
+                    data = []
+                self.handle(item)
+        if data:
+            self._handle_data(data)
+
+    def _handle_data(self, items: list[Received]) -> None:
+        decoders = _DECODERS
+        for item in items:
+            if item.message is None:
+                # decoded once, here: the controller, the digest and the log's publish time all use
+                # it (an invalid payload stays undecoded: each consumer counts or rejects it)
+                try:
+                    item.message = decoders[item.tag](item.payload)
+                except FleetError:
+                    pass
+        self._received_many(items)
+        state = wire.STATE
+        for item in items:
+            if item.tag == state:
+                self._on_state(item)
 
     def _robot(self, key: str) -> int | None:
         """The robot of a state key (cached for the fleet's own keys; others parsed each time)."""
@@ -519,19 +559,7 @@ class ControlLoop:
                 pass
         if tag == wire.STATE:
             self.sink.received(item)
-            rid = self._robot(item.key)
-            link = self.core.links.get(rid)
-            if link is None:
-                return
-            rejected = link.states_rejected
-            message = item.message  # decoded in process: the bytes are not needed (nor encoded)
-            if self.core.on_state(item.t, rid, item.payload if message is None else b"", message):
-                self.monitor.on_state(rid)
-                if self.confirm is not None:
-                    st = link.state
-                    self.confirm.on_state(item.t, self.core.index[rid], st.v, st.w, st.cmd_seq, st.stopped)
-            elif link.states_rejected > rejected:
-                self._state_rejected(item, rid)
+            self._on_state(item)
         elif tag == wire.TRUTH or tag == wire.LINK:
             self.sink.received(item)
         elif tag == TAG_ALIVE:
@@ -550,6 +578,22 @@ class ControlLoop:
                 self.say(f"robot {rid} lost (its liveliness token went away); controlling the others")
             if fault is not None and self.fault is None:
                 self.fault = fault
+
+    def _on_state(self, item: Received) -> None:
+        """A state sample (decoded, recorded) to the controller and the fleet's monitors."""
+        rid = self._robot(item.key)
+        link = self.core.links.get(rid)
+        if link is None:
+            return
+        rejected = link.states_rejected
+        message = item.message  # decoded in process: the bytes are not needed (nor encoded)
+        if self.core.on_state(item.t, rid, item.payload if message is None else b"", message):
+            self.monitor.on_state(rid)
+            if self.confirm is not None:
+                st = link.state
+                self.confirm.on_state(item.t, self.core.index[rid], st.v, st.w, st.cmd_seq, st.stopped)
+        elif link.states_rejected > rejected:
+            self._state_rejected(item, rid)
 
     def _state_rejected(self, item: Received, rid: int) -> None:
         """Log why a state payload was rejected (the first :data:`MAX_REJECT_EVENTS`)."""

@@ -48,7 +48,7 @@ __all__ = [
     "tick_count", "schedule_start", "TickSchedule",
     "Event", "finite_list", "breach_flags", "diagnostics_record", "VIEW_DIAGNOSTICS",
     "BreachTracker", "BreachPolicy", "FleetMonitor", "Fault", "LoopHealth", "StopConfirmation", "not_following",
-    "OVERLOADED", "STALLED", "overload_fault",
+    "OVERLOADED", "STALLED", "overload_fault", "START_BACKLOG_PERIODS", "startup_backlog_problem",
 ]
 
 #: The controller starts its tick schedule this fraction of a period after it first holds a
@@ -463,6 +463,19 @@ OVERLOADED = "overloaded"
 STALLED = "stalled"
 
 
+#: The start rule's last condition: the controller's queue emptied within this many periods. A
+#: controller starved of CPU while its agents came up holds seconds of samples; starting on them,
+#: it never caught up (1,000 robots: stopped overloaded 1.0 s after the start, twice in three).
+START_BACKLOG_PERIODS = 1.0
+
+
+def startup_backlog_problem(backlog_s: float, robots: int, timeout_s: float) -> str:
+    """The one line for a fleet that came up but whose samples the controller did not catch up
+    with (:data:`START_BACKLOG_PERIODS`) within ``runtime.startup_timeout_s``."""
+    return (f"the controller cannot keep up with the samples of {robots} robots: every robot came up, but its "
+            f"queue was {backlog_s:.1f} s behind at runtime.startup_timeout_s = {timeout_s:g} s")
+
+
 def overload_fault(backlog_s: float, max_state_age_s: float, robots: int, stalled_s: float = 0.0) -> Fault | None:
     """The fault of a controller that has not caught up with its incoming samples for longer than
     ``max_state_age_s`` (``backlog_s``: since it last emptied its queues [s]); None while it
@@ -530,8 +543,12 @@ class FleetMonitor:
         self._index = {rid: k for k, rid in enumerate(self.robot_ids)}
         self._edge_i = np.array([self._index.get(i, 0) for i, _ in self.edges], np.int64)
         self._edge_j = np.array([self._index.get(j, 0) for _, j in self.edges], np.int64)
-        self._edges_of = {rid: np.array([e for e, pair in enumerate(self.edges) if rid in pair], np.int64)
-                          for rid in self.robot_ids}
+        edges_of: dict[int, list[int]] = {rid: [] for rid in self.robot_ids}
+        for e, pair in enumerate(self.edges):  # one pass (robots x edges took 0.25 s at 1,000 robots)
+            for rid in dict.fromkeys(pair):
+                if rid in edges_of:
+                    edges_of[rid].append(e)
+        self._edges_of = {rid: np.array(es, np.int64) for rid, es in edges_of.items()}
         self._edge_start = np.full(len(self.edges), np.inf)  # when each edge began to come back [s]
         self._edge_settled = np.full(len(self.edges), np.inf)  # since when its margin is REJOIN_MARGIN [s]
         self._back: dict[int, float] = {}  # following again since a time [s], edges still coming back

@@ -60,6 +60,33 @@ def test_the_mcap_library_reads_messages_summary_and_indexes(compression):
         assert index.message_index_length > 0 and index.message_index_offsets
 
 
+def test_messages_added_in_batches_make_the_same_file():
+    # a batch of messages, across chunk boundaries and with out-of-order log times, gives the
+    # bytes one call per message gives
+    rows = [(1 + k % 3, 5_000_000 - 3 * k if k % 7 == 0 else 1_000_000 + 11 * k, bytes([k % 256]) * (k % 90),
+             900_000 + k, k) for k in range(2000)]
+
+    def file_of(batches):
+        buf = io.BytesIO()
+        w = McapWriter(buf, chunk_size=4096)
+        w.start("fleet", "test")
+        for k in range(3):
+            w.register_channel(f"t{k}", "msgpack", 0)
+        if batches:
+            for i in range(0, len(rows), 333):
+                w.add_messages(rows[i:i + 333])
+        else:
+            for row in rows:
+                w.add_message(*row)
+        w.finish()
+        return buf.getvalue(), w.messages
+
+    one, n_one = file_of(False)
+    many, n_many = file_of(True)
+    assert one == many and n_one == n_many == 2000
+    assert len(list(make_reader(io.BytesIO(many)).get_summary().chunk_indexes)) > 10
+
+
 def test_sequential_readers_agree():
     buf = io.BytesIO()
     _write(buf)

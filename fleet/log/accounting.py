@@ -201,7 +201,12 @@ class LinkAccount:
     # -- inputs
     def on_command(self, seq: int, stamp: float) -> None:
         self.commands_logged += 1
-        old = _mark(self._cmd, seq, _SENT)
+        flags = self._cmd
+        if 0 <= seq < len(flags):  # _mark's common case, inline: a tick calls this once per robot
+            old = flags[seq]
+            flags[seq] = old | _SENT
+        else:
+            old = _mark(flags, seq, _SENT)
         if old >= 0 and not old & _SENT:
             self._sent += 1
             if old & _DELAYED:

@@ -255,6 +255,30 @@ class McapWriter:
         if len(buf) >= self.chunk_size:
             self.flush()
 
+    def add_messages(self, messages: list[tuple[int, int, bytes, int, int]]) -> None:
+        """:meth:`add_message` of each ``(channel_id, log_time, data, publish_time, sequence)``, in
+        order (one call for a tick's commands or a slice of samples: a thousand of them cost 2 ms
+        one call each)."""
+        pack, head = _MESSAGE_HEAD.pack, _MESSAGE
+        limit = self.chunk_size
+        chunk = self._chunk
+        buf, channels, times, offsets = chunk.buf, chunk.channels, chunk.times, chunk.offsets
+        for channel_id, log_time, data, publish_time, sequence in messages:
+            channels.append(channel_id)
+            times.append(log_time)
+            offsets.append(len(buf))
+            buf += pack(head, 22 + len(data), channel_id, sequence & 0xFFFFFFFF, log_time, publish_time)
+            buf += data
+            if chunk.start < 0 or log_time < chunk.start:
+                chunk.start = log_time
+            if log_time > chunk.end:
+                chunk.end = log_time
+            self._messages += 1
+            if len(buf) >= limit:
+                self.flush()
+                chunk = self._chunk
+                buf, channels, times, offsets = chunk.buf, chunk.channels, chunk.times, chunk.offsets
+
     def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes,
                        salvage: bool = False) -> None:
         """An attachment, after the messages so far. ``salvage``: also after a write error, if

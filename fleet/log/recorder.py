@@ -396,15 +396,21 @@ class McapRecorder:
     def write_many(self, messages: list[tuple[str, bytes, float, float]]) -> None:
         """:meth:`write` of ``(topic, payload, log_time_s, publish_time_s)`` each, under one lock."""
         channels, sequence = self._channels, self._sequence
+        rows = []
         with self._lock:
             writer = self._require_open()
-            add = writer.add_message
-            for topic, payload, log_time_s, publish_time_s in messages:
-                cid = channels.get(topic)
-                if cid is None:
-                    raise KeyError(f"topic {topic!r} is not registered; call channel() first")
-                add(cid, _ns(log_time_s), payload, _ns(publish_time_s), sequence[cid])
-                sequence[cid] += 1
+            try:
+                for topic, payload, log_time_s, publish_time_s in messages:
+                    cid = channels.get(topic)
+                    if cid is None:
+                        raise KeyError(f"topic {topic!r} is not registered; call channel() first")
+                    log_ns, pub_ns = round(log_time_s * 1e9), round(publish_time_s * 1e9)
+                    if log_ns < 0 or pub_ns < 0:
+                        _ns(min(log_time_s, publish_time_s))  # raises, naming the time
+                    rows.append((cid, log_ns, payload, pub_ns, sequence[cid]))
+                    sequence[cid] += 1
+            finally:  # the messages before a bad one are written, as one write() each would have
+                writer.add_messages(rows)
             self._maybe_cut()
 
     def _maybe_cut(self) -> None:

@@ -438,12 +438,18 @@ def decode_link_batch(payload: bytes) -> dict[str, Any]:
     events = _get(obj, "events", "link")
     if type(events) is not list:
         raise WireError(f"link.events: must be a list, got {type(events).__name__}")
+    largest = _LARGEST
     for k, ev in enumerate(events):
-        if type(ev) is dict:  # the common case checked in one expression, the message built only on error
-            get = ev.get
-            t, name, seq, delay = get("t"), get("event"), get("seq"), get("delay", 0.0)
+        # the common case checked in one expression (subscripts: a fifth cheaper than get() per
+        # field), the message built only on error
+        try:
+            t, name, seq = ev["t"], ev["event"], ev["seq"]
+            delay = ev.get("delay", 0.0)
+        except (KeyError, TypeError, AttributeError, IndexError):
+            pass
+        else:
             if (type(t) is float and type(name) is str and type(seq) is int and type(delay) is float
-                    and -_LARGEST <= t <= _LARGEST and -1 <= seq <= MAX_SEQ and -_LARGEST <= delay <= _LARGEST):
+                    and -largest <= t <= largest and -1 <= seq <= MAX_SEQ and -largest <= delay <= largest):
                 continue
         where = f"link.events[{k}]"
         if type(ev) is not dict:

@@ -84,7 +84,11 @@ def test_messages_added_in_batches_make_the_same_file():
     one, n_one = file_of(False)
     many, n_many = file_of(True)
     assert one == many and n_one == n_many == 2000
-    assert len(list(make_reader(io.BytesIO(many)).get_summary().chunk_indexes)) > 10
+    reader = make_reader(io.BytesIO(many))
+    assert len(reader.get_summary().chunk_indexes) > 10
+    got = [(ch.id, m.log_time, m.data, m.publish_time, m.sequence)
+           for _, ch, m in reader.iter_messages(log_time_order=False)]
+    assert got == rows  # every message, in the order added, with its fields
 
 
 def test_sequential_readers_agree():

@@ -240,20 +240,7 @@ class McapWriter:
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
         """One message (times in nanoseconds)."""
-        chunk = self._chunk
-        buf = chunk.buf
-        chunk.channels.append(channel_id)
-        chunk.times.append(log_time)
-        chunk.offsets.append(len(buf))
-        buf += _MESSAGE_HEAD.pack(_MESSAGE, 22 + len(data), channel_id, sequence & 0xFFFFFFFF, log_time, publish_time)
-        buf += data
-        if chunk.start < 0 or log_time < chunk.start:
-            chunk.start = log_time
-        if log_time > chunk.end:
-            chunk.end = log_time
-        self._messages += 1
-        if len(buf) >= self.chunk_size:
-            self.flush()
+        self.add_messages([(channel_id, log_time, data, publish_time, sequence)])
 
     def add_messages(self, messages: list[tuple[int, int, bytes, int, int]]) -> None:
         """:meth:`add_message` of each ``(channel_id, log_time, data, publish_time, sequence)``, in

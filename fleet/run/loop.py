@@ -550,18 +550,8 @@ class ControlLoop:
 
     def handle(self, item: Received) -> None:
         tag = item.tag
-        if item.message is None and tag in _DECODERS:
-            # decoded once, here: the controller, the digest and the log's publish time all use it
-            # (an invalid payload stays undecoded: each consumer counts or rejects it)
-            try:
-                item.message = _DECODERS[tag](item.payload)
-            except FleetError:
-                pass
-        if tag == wire.STATE:
-            self.sink.received(item)
-            self._on_state(item)
-        elif tag == wire.TRUTH or tag == wire.LINK:
-            self.sink.received(item)
+        if tag in _DECODERS:
+            self._handle_data([item])
         elif tag == TAG_ALIVE:
             rid = robot_of(item.key)
             for event in self.monitor.on_alive(item.t, rid, self.phase == "running"):

@@ -136,8 +136,7 @@ class RunDigest:
         """:meth:`received` of each sample, in order."""
         topics = self._topics
         state, truth, link = wire.STATE, wire.TRUTH, wire.LINK
-        on_state, on_link = self.on_state, self.on_link
-        add_truth = self.aligner.add if self.ground_truth else None
+        on_state, on_truth, on_link = self.on_state, self.on_truth, self.on_link
         for item in items:
             where = topics.get(item.key)
             if where is None:
@@ -149,8 +148,7 @@ class RunDigest:
                     on_state(rid, message.stamp if message is not None else stamp_of(item.payload, math.nan))
                 elif leaf == truth:
                     tr = message if message is not None else wire.decode_truth(item.payload)
-                    if add_truth is not None:
-                        add_truth(rid, tr.stamp, tr.x, tr.y, tr.theta)
+                    on_truth(rid, tr.stamp, tr.x, tr.y, tr.theta)
                 elif leaf == link:
                     batch = message if message is not None else wire.decode_link_batch(item.payload)
                     on_link(rid, batch["events"])

@@ -187,8 +187,7 @@ class Tee:
             s.commands(stamp, sent)
 
     def received(self, item: Received) -> None:
-        for s in self.sinks:
-            s.received(item)
+        self.received_many([item])
 
     def received_many(self, items: list[Received]) -> None:
         for many in self._received_many:

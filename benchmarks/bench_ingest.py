@@ -12,8 +12,8 @@ built as the real-time run builds it: the controller core, the MCAP log (to a te
 and the summary digest. Nothing else runs: no Zenoh, no ticks, no agents.
 
 Prints, per fleet size, the median over ``--repeats`` of the wall time per message (all kinds
-together, and the samples per second of the whole fleet it is), and the share of one core the
-fleet's traffic takes (its messages per second times the cost of one).
+together) and the share of one core the fleet's traffic takes at that cost (its messages per
+second of virtual time times the cost of one).
 """
 
 from __future__ import annotations

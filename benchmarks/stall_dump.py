@@ -23,23 +23,28 @@ def main() -> int:
 
     out = open(sys.argv[1], "w")  # faulthandler writes to it until the process ends
 
+    running = [False]  # armed only while the ticks run: the stop and shutdown pump samples too, then exit
+
     def armed(method):
         def wrapper(self, *args, **kwargs):
-            faulthandler.dump_traceback_later(STALL_S, repeat=True, file=out)
+            if running[0]:
+                faulthandler.dump_traceback_later(STALL_S, repeat=True, file=out)
             return method(self, *args, **kwargs)
         return wrapper
 
     loop.ControlLoop._tick = armed(loop.ControlLoop._tick)
     loop.ControlLoop.handle_all = armed(loop.ControlLoop.handle_all)
-    run = loop.ControlLoop.run
+    run = loop.ControlLoop.run_ticks  # both runners' running phase
 
     def run_and_disarm(self, *args, **kwargs):
+        running[0] = True
         try:
             return run(self, *args, **kwargs)
         finally:
+            running[0] = False
             faulthandler.cancel_dump_traceback_later()
 
-    loop.ControlLoop.run = run_and_disarm
+    loop.ControlLoop.run_ticks = run_and_disarm
     return controller(sys.argv[2:])
 
 

@@ -161,6 +161,18 @@ def test_sample_queue_never_blocks_when_full():
     assert q.get(0) is None
 
 
+def test_sample_queue_backlog_is_the_oldest_waiting_samples_age():
+    q = SampleQueue()
+    assert q.backlog_s(10.0) == 0.0  # none waits
+    q.put(Received("state", "k", 9.5, b"a"))
+    q.put(Received("state", "k", 9.8, b"b"))
+    assert q.backlog_s(10.0) == pytest.approx(0.5)
+    q.get(0)
+    assert q.backlog_s(10.0) == pytest.approx(0.2)
+    q.drain()
+    assert q.backlog_s(10.0) == 0.0
+
+
 def test_wall_clock_is_unix_time():
     assert WallClock().now() == pytest.approx(time.time(), abs=0.1)
 

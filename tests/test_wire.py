@@ -285,3 +285,82 @@ def test_a_ticks_commands_encode_as_one_array_to_the_same_bytes(ctl):
                    for q, a, b in zip(seqs, v, w)]
     assert [wire.decode_command(p) for p in got][4] == wire.Command(300, 2.5, float(v[4]), float(w[4]), ctl)
     assert wire.encode_commands(np.zeros(0, np.int64), 1.0, [], [], ctl) == []
+
+
+# ------------------------------------------------------------------ the typed fast path
+
+def test_the_encoders_messages_take_the_typed_path():
+    # what the agents and the controller send is decoded by msgspec, not by the field checks
+    assert wire._FAST_COMMAND(wire.encode_command(Command(3, 1.5, 0.2, -0.1, CTL))).ctl == CTL
+    assert wire._FAST_STATE(wire.encode_state(State(7, 2.5, 1.0, -2.0, 3.0, 0.1, 0.2, -1, True))).cmd_seq == -1
+    assert wire._FAST_TRUTH(wire.encode_truth(Truth(1.0, 2.0, 3.0, 0.5, 0.1, 0.2))).theta == 0.5
+    batch = wire.encode_link_batch(4, 1.0, [{"t": 1.0, "event": "delayed", "seq": 2, "delay": 0.02},
+                                            {"t": 1.1, "event": "executed", "seq": 2}])
+    assert [(e.event, e.delay) for e in wire._FAST_LINK(batch).events] == [("delayed", 0.02), ("executed", None)]
+
+
+def _outcome(decode, data):
+    try:
+        return decode(data)
+    except WireError:
+        return WireError
+
+
+def _same(a, b) -> bool:
+    """Equal outcomes, floats compared as floats (an int accepted for a float is converted)."""
+    if a is WireError or b is WireError:
+        return a is b
+    return len(a) == len(b) and all(
+        (x != x and y != y) or (x == y and (type(x) is type(y) or {type(x), type(y)} <= {int, float}))
+        for x, y in zip(a, b))
+
+
+TRUTH = {"stamp": 2.5, "x": 1.0, "y": -2.0, "theta": 3.0, "v": 0.1, "w": 0.2}
+near_values = field_values | st.sampled_from([CTL, "", "x" * 65, 1e308, -1e6, 1e6 + 1, 2**63, -(2**63)])
+
+
+@settings(max_examples=600, deadline=None)
+@given(st.sampled_from(["cmd", "state", "truth"]),
+       st.dictionaries(st.sampled_from(sorted(set(STATE) | set(CMD) | {"ctl", "extra"})), near_values, max_size=6),
+       st.sets(st.sampled_from(sorted(set(STATE) | {"ctl"})), max_size=2))
+def test_the_typed_path_accepts_what_the_checks_accept_with_the_same_values(kind, over, missing):
+    base, fast, checked = {
+        "cmd": (CMD, wire.decode_command, wire._checked_command),
+        "state": (STATE, wire.decode_state, wire._checked_state),
+        "truth": (TRUTH, wire.truth_fields, wire._checked_truth),
+    }[kind]
+    obj = {k: v for k, v in {**base, **over}.items() if k not in missing}
+    data = pack(obj)
+    assert _same(_outcome(fast, data), _outcome(checked, data)), obj
+    if kind == "cmd":
+        assert _same(_outcome(wire.command_fields, data), _outcome(lambda d: wire._checked_command(d)[:4], data))
+
+
+event_values = st.fixed_dictionaries(
+    {"t": st.sampled_from([1.0, 2, math.nan, math.inf, True, None, "1"]),
+     "event": st.sampled_from(["delayed", "delivered", "state_delayed", 3, None]),
+     "seq": st.sampled_from([0, 5, -1, -2, 2**63, 1.0, True])},
+    optional={"delay": st.sampled_from([0.02, 0, math.nan, None, "a", -1e308]),
+              "reason": st.sampled_from(["watchdog", 1])})
+
+
+@settings(max_examples=600, deadline=None)
+@given(st.lists(event_values | st.sampled_from([1, [], "x"]), max_size=4),
+       st.sampled_from([1, -1, True, 2**63]), st.sampled_from([1.0, 3, math.nan, None]))
+def test_link_rows_are_the_checked_batchs_events(events, robot, stamp):
+    data = pack({"robot": robot, "stamp": stamp, "events": events})
+    rows = _outcome(wire.link_event_rows, data)
+    checked = _outcome(lambda d: wire.event_rows(wire.decode_link_batch(d)["events"]), data)
+    assert (rows is WireError) == (checked is WireError), events
+    if rows is not WireError:
+        assert len(rows) == len(checked) and all(_same(a, b) for a, b in zip(rows, checked))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(["stamp", "seq", "x"]), near_values, max_size=3) | msgpack_values)
+def test_stamp_of_is_msgpacks_stamp(obj):
+    from fleet.log import layout
+
+    data = pack(obj)
+    fast, checked = layout.stamp_of(data, -7.0), layout._checked_stamp_of(data, -7.0)
+    assert fast == checked and type(fast) is type(checked)

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from fleet.net.wire import LINK_BATCH_PERIOD_S
+from fleet.net.wire import LINK_BATCH_PERIOD_S, LinkEventRow, event_rows
 
 __all__ = ["Quantiles", "LinkAccount", "LINK_SETTLE_S", "settle", "fleet_delivery_ratio",
            "fleet_uplink_delivery_ratio", "percentiles", "distribution"]
@@ -216,21 +216,26 @@ class LinkAccount:
             self._ring_stamp[slot] = stamp
 
     def on_events(self, events: Sequence[Mapping[str, Any]]) -> None:
-        if not events:
+        """The events of a link batch, as decoded maps (:func:`fleet.net.wire.decode_link_batch`)."""
+        if events:
+            self.on_event_rows(event_rows(events))
+
+    def on_event_rows(self, rows: Sequence[LinkEventRow]) -> None:
+        """The events of a link batch as ``(event, t, seq, delay)`` rows
+        (:func:`fleet.net.wire.link_event_rows`)."""
+        if not rows:
             return
         cmd, state, kinds = self._cmd, self._state, self.kinds
-        last = events[-1]["t"]
+        last = rows[-1][1]
         if last > self.latest_t:
             self.latest_t = last
         ring_seq, ring_stamp, series = self._ring_seq, self._ring_stamp, self.keep_series
         # each distribution's values gathered in order and added at once (Quantiles.extend)
         link_delays, path_delays, state_delays, delivery_delays = [], [], [], []
         delivered = dropped = seen = reported = states_ok = 0
-        for ev in events:
-            name = ev["event"]
+        for name, t, seq, delay in rows:
             kinds[name] = kinds.get(name, 0) + 1
             if name == "delayed":
-                seq, delay = ev["seq"], ev.get("delay")
                 if delay is not None:
                     link_delays.append(delay)
                 old = _mark(cmd, seq, _DELAYED)
@@ -242,18 +247,16 @@ class LinkAccount:
                     if delay is not None:
                         slot = seq % _STAMP_RING
                         if ring_seq[slot] == seq:
-                            path_delays.append(ev["t"] + delay - ring_stamp[slot])
+                            path_delays.append(t + delay - ring_stamp[slot])
             elif name == "state_delayed":
-                old = _mark(state, ev["seq"], _STATE_OK)
+                old = _mark(state, seq, _STATE_OK)
                 if old >= 0 and not old & _STATE_OK:
                     states_ok += 1
                     if not old & _STATE_LOST:
                         reported += 1
-                delay = ev.get("delay")
                 if delay is not None:
                     state_delays.append(delay)
             elif name == "delivered":
-                seq = ev["seq"]
                 old = _mark(cmd, seq, _DELIVERED)
                 if old >= 0 and not old & _DELIVERED:
                     if seq < self._max_delivered:
@@ -262,26 +265,26 @@ class LinkAccount:
                         self._max_delivered = seq
                     slot = seq % _STAMP_RING
                     if ring_seq[slot] == seq:
-                        delay = ev["t"] - ring_stamp[slot]
+                        delay = t - ring_stamp[slot]
                         delivery_delays.append(delay)
                         if series:
                             self.delivered_series.append((ring_stamp[slot], delay))
             elif name == "dropped":
-                old = _mark(cmd, ev["seq"], _DROPPED)
+                old = _mark(cmd, seq, _DROPPED)
                 if old >= 0 and not old & _DROPPED:
                     dropped += 1
                     if not old & _DELAYED:
                         seen += 1
                 if series:
-                    self.event_times["dropped"].append(ev["t"])
+                    self.event_times["dropped"].append(t)
             elif name == "state_dropped":
-                old = _mark(state, ev["seq"], _STATE_LOST)
+                old = _mark(state, seq, _STATE_LOST)
                 if old >= 0 and not old & (_STATE_OK | _STATE_LOST):
                     reported += 1
             elif name == "rejected":
                 self.rejected += 1
             elif series and (name == "stale" or name == "watchdog"):
-                self.event_times[name].append(ev["t"])
+                self.event_times[name].append(t)
         self._delivered += delivered
         self._dropped += dropped
         self._seen += seen

@@ -35,9 +35,10 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import msgpack
+import msgspec
 
 from fleet.errors import ConfigError
 from fleet.net import wire
@@ -302,9 +303,25 @@ def parse_robot_topic(topic: str) -> tuple[str, int, str] | None:
     return m.group("fleet"), int(m.group("id")), m.group("leaf")
 
 
+class _Stamped(msgspec.Struct):
+    stamp: Annotated[float, msgspec.Meta(ge=0.0, lt=1e12)]
+
+
+# the typed fast path (see fleet.net.wire): the stamp alone, the map's other fields skipped
+_FAST_STAMP = msgspec.msgpack.Decoder(_Stamped).decode
+
+
 def stamp_of(payload: bytes, default: float) -> float:
     """The ``stamp`` field of a msgpack map (a message's publish time in the log), or ``default``
     if there is no usable one."""
+    try:
+        return _FAST_STAMP(payload).stamp
+    except (msgspec.DecodeError, TypeError):
+        return _checked_stamp_of(payload, default)
+
+
+def _checked_stamp_of(payload: bytes, default: float) -> float:
+    """:func:`stamp_of` through msgpack (what refuses the typed path; its reference in tests)."""
     try:
         stamp = msgpack.unpackb(payload, raw=False).get("stamp")
     except Exception:  # not msgpack, not a map: recorded anyway, with the receive time

@@ -333,7 +333,7 @@ class FleetLog:
         route.account.on_command(seq, stamp)
 
     def _on_link(self, route: _Route, log_t: float, pub_t: float, data: bytes) -> None:
-        route.account.on_events(wire.decode_link_batch(data)["events"])
+        route.account.on_event_rows(wire.link_event_rows(data))
 
     def _on_state(self, route: _Route, log_t: float, pub_t: float, data: bytes) -> None:
         tally = route.tally

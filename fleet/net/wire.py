@@ -32,9 +32,10 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Iterable
-from typing import Any, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
 import msgpack
+import msgspec
 import numpy as np
 
 from fleet.errors import WireError
@@ -47,7 +48,7 @@ __all__ = [
     "Command", "State", "Truth",
     "encode_command", "encode_commands", "decode_command", "encode_state", "decode_state",
     "encode_truth", "decode_truth", "encode_link_batch", "decode_link_batch",
-    "truth_rows", "link_events",
+    "truth_rows", "link_events", "link_event_rows", "event_rows",
 ]
 
 #: Largest accepted velocity magnitude [m/s or rad/s]; larger is a corrupt message.
@@ -215,6 +216,72 @@ class Truth(NamedTuple):
 _packb = msgpack.packb
 _unpackb = msgpack.unpackb
 _isfinite = math.isfinite
+_LARGEST = sys.float_info.max
+
+# ------------------------------------------------------------------ the typed fast path
+#
+# msgspec decodes a well-formed payload straight into typed fields, its constraints the checks
+# below (finite numbers, velocity bounds, sequence ranges, ctl lengths; a bool is not an int, an
+# int is accepted for a float): a state in a third of the time of msgpack and the checks in Python.
+# It accepts only what the checked decoders accept, with the same values; anything it refuses goes
+# through them, so a bad payload's WireError names its fault as before. One difference, by design:
+# it skips the fields it does not know without decoding them (an invalid UTF-8 string there is
+# not an error).
+_FLOAT = Annotated[float, msgspec.Meta(ge=-_LARGEST, le=_LARGEST)]
+_SPEED = Annotated[float, msgspec.Meta(ge=-MAX_SPEED, le=MAX_SPEED)]
+_SEQ = Annotated[int, msgspec.Meta(ge=0, le=MAX_SEQ)]
+_SEQ_OR_NONE = Annotated[int, msgspec.Meta(ge=-1, le=MAX_SEQ)]
+_CTL = Annotated[str, msgspec.Meta(min_length=1, max_length=MAX_CTL_LEN)]
+
+
+class _CommandMap(msgspec.Struct):
+    seq: _SEQ
+    stamp: _FLOAT
+    v: _SPEED
+    w: _SPEED
+    ctl: _CTL | None = None
+
+
+class _StateMap(msgspec.Struct):
+    seq: _SEQ
+    stamp: _FLOAT
+    x: _FLOAT
+    y: _FLOAT
+    theta: _FLOAT
+    v: _SPEED
+    w: _SPEED
+    cmd_seq: _SEQ_OR_NONE
+    stopped: bool
+    ctl: _CTL | None = None
+
+
+class _TruthMap(msgspec.Struct):
+    stamp: _FLOAT
+    x: _FLOAT
+    y: _FLOAT
+    theta: _FLOAT
+    v: _SPEED
+    w: _SPEED
+
+
+class _LinkEventMap(msgspec.Struct):
+    t: _FLOAT
+    event: str
+    seq: _SEQ_OR_NONE
+    delay: _FLOAT = None  # absent: None; present, it must be a finite number (nil is refused)
+
+
+class _LinkBatchMap(msgspec.Struct):
+    robot: _SEQ
+    stamp: _FLOAT
+    events: list[_LinkEventMap]
+
+
+_FAST_COMMAND = msgspec.msgpack.Decoder(_CommandMap).decode
+_FAST_STATE = msgspec.msgpack.Decoder(_StateMap).decode
+_FAST_TRUTH = msgspec.msgpack.Decoder(_TruthMap).decode
+_FAST_LINK = msgspec.msgpack.Decoder(_LinkBatchMap).decode
+_FAST_REFUSED = (msgspec.DecodeError, TypeError)  # ValidationError is a DecodeError
 
 
 def _map(payload: Any, what: str) -> dict:
@@ -246,9 +313,6 @@ def _int(obj: dict, key: str, what: str, minimum: int) -> int:
     if value < minimum:
         raise WireError(f"{what}.{key}: must be >= {minimum}, got {value}")
     raise WireError(f"{what}.{key}: {value} does not fit a signed 64-bit int")
-
-
-_LARGEST = sys.float_info.max
 
 
 def _float(obj: dict, key: str, what: str, bound: float = _LARGEST) -> float:
@@ -329,29 +393,28 @@ def encode_commands(seqs: Any, stamp: float, v: Any, w: Any, ctl: str | None = N
 def command_fields(payload: bytes) -> tuple[int, float, float, float]:
     """``(seq, stamp, v, w)`` of a valid command payload (what :func:`decode_command` checks,
     without building the object: a log reader's path); raises :class:`WireError` otherwise."""
-    obj = _map(payload, "cmd")
-    fields = _command_fields(obj)
-    if "ctl" in obj:
-        _ctl(obj, "cmd")
-    return fields
-
-
-def _command_fields(obj: dict) -> tuple[int, float, float, float]:
-    get = obj.get
-    seq, stamp, v, w = get("seq"), get("stamp"), get("v"), get("w")
-    # the common case in one expression (a float outside +-bound, NaN included, fails it)
-    if (type(seq) is int and type(stamp) is float and type(v) is float and type(w) is float
-            and 0 <= seq <= MAX_SEQ and -_LARGEST <= stamp <= _LARGEST
-            and -MAX_SPEED <= v <= MAX_SPEED and -MAX_SPEED <= w <= MAX_SPEED):
-        return seq, stamp, v, w
-    return (_int(obj, "seq", "cmd", 0), _float(obj, "stamp", "cmd"),
-            _float(obj, "v", "cmd", MAX_SPEED), _float(obj, "w", "cmd", MAX_SPEED))
+    try:
+        m = _FAST_COMMAND(payload)
+    except _FAST_REFUSED:
+        return _checked_command(payload)[:4]
+    return m.seq, m.stamp, m.v, m.w
 
 
 def decode_command(payload: bytes) -> Command:
     """Parse a command payload; raises :class:`WireError` if it is not a valid command."""
+    try:
+        m = _FAST_COMMAND(payload)
+    except _FAST_REFUSED:
+        return _checked_command(payload)
+    return Command(m.seq, m.stamp, m.v, m.w, m.ctl)
+
+
+def _checked_command(payload: bytes) -> Command:
+    """:func:`decode_command` field by field: the error names the first field at fault (and the
+    typed path is tested against it)."""
     obj = _map(payload, "cmd")
-    return Command(*_command_fields(obj), _ctl(obj, "cmd"))
+    return Command(_int(obj, "seq", "cmd", 0), _float(obj, "stamp", "cmd"), _float(obj, "v", "cmd", MAX_SPEED),
+                   _float(obj, "w", "cmd", MAX_SPEED), _ctl(obj, "cmd"))
 
 
 def encode_state(state: State) -> bytes:
@@ -367,18 +430,16 @@ def encode_state(state: State) -> bytes:
 
 def decode_state(payload: bytes) -> State:
     """Parse a state payload; raises :class:`WireError` if it is not a valid state."""
+    try:
+        m = _FAST_STATE(payload)
+    except _FAST_REFUSED:
+        return _checked_state(payload)
+    return State(m.seq, m.stamp, m.x, m.y, m.theta, m.v, m.w, m.cmd_seq, m.stopped, m.ctl)
+
+
+def _checked_state(payload: bytes) -> State:
+    """:func:`decode_state` field by field (see :func:`_checked_command`)."""
     obj = _map(payload, "state")
-    get = obj.get
-    seq, stamp, x, y, theta = get("seq"), get("stamp"), get("x"), get("y"), get("theta")
-    v, w, cmd_seq, stopped, ctl = get("v"), get("w"), get("cmd_seq"), get("stopped"), get("ctl")
-    # the common case checked in one expression; the field-by-field checks below name what is wrong
-    if (type(seq) is int and type(stamp) is float and type(x) is float and type(y) is float
-            and type(theta) is float and type(v) is float and type(w) is float and type(cmd_seq) is int
-            and type(stopped) is bool and 0 <= seq <= MAX_SEQ and -1 <= cmd_seq <= MAX_SEQ
-            and -_LARGEST <= stamp <= _LARGEST and -_LARGEST <= x <= _LARGEST and -_LARGEST <= y <= _LARGEST
-            and -_LARGEST <= theta <= _LARGEST and -MAX_SPEED <= v <= MAX_SPEED and -MAX_SPEED <= w <= MAX_SPEED
-            and (ctl is None or (type(ctl) is str and 0 < len(ctl) <= MAX_CTL_LEN))):
-        return State(seq, stamp, x, y, theta, v, w, cmd_seq, stopped, ctl)
     return State(
         _int(obj, "seq", "state", 0),
         _float(obj, "stamp", "state"),
@@ -402,14 +463,16 @@ def encode_truth(truth: Truth) -> bytes:
 def truth_fields(payload: bytes) -> tuple[float, float, float, float, float, float]:
     """``(stamp, x, y, theta, v, w)`` of a valid truth payload (the checks of
     :func:`decode_truth`, without the object); raises :class:`WireError` otherwise."""
+    try:
+        m = _FAST_TRUTH(payload)
+    except _FAST_REFUSED:
+        return _checked_truth(payload)
+    return m.stamp, m.x, m.y, m.theta, m.v, m.w
+
+
+def _checked_truth(payload: bytes) -> tuple[float, float, float, float, float, float]:
+    """:func:`truth_fields` field by field (see :func:`_checked_command`)."""
     obj = _map(payload, "truth")
-    get = obj.get
-    stamp, x, y, theta, v, w = get("stamp"), get("x"), get("y"), get("theta"), get("v"), get("w")
-    if (type(stamp) is float and type(x) is float and type(y) is float and type(theta) is float
-            and type(v) is float and type(w) is float
-            and -_LARGEST <= stamp <= _LARGEST and -_LARGEST <= x <= _LARGEST and -_LARGEST <= y <= _LARGEST
-            and -_LARGEST <= theta <= _LARGEST and -MAX_SPEED <= v <= MAX_SPEED and -MAX_SPEED <= w <= MAX_SPEED):
-        return stamp, x, y, theta, v, w
     return (_float(obj, "stamp", "truth"), _float(obj, "x", "truth"), _float(obj, "y", "truth"),
             _float(obj, "theta", "truth"), _float(obj, "v", "truth", MAX_SPEED), _float(obj, "w", "truth", MAX_SPEED))
 
@@ -461,6 +524,27 @@ def decode_link_batch(payload: bytes) -> dict[str, Any]:
         if "delay" in ev:
             _float(ev, "delay", where)
     return {"robot": robot, "stamp": stamp, "events": events}
+
+
+#: One link event as the link accounting reads it: (event, t, seq, delay or None).
+LinkEventRow = tuple[str, float, int, float | None]
+
+
+def link_event_rows(payload: bytes) -> list[LinkEventRow]:
+    """``(event, t, seq, delay)`` of each event of a valid link batch (``delay`` None where the
+    event has none), what :class:`fleet.log.accounting.LinkAccount` counts, without building a map
+    per event: a log reader's path. The checks of :func:`decode_link_batch`; raises
+    :class:`WireError` for what it refuses."""
+    try:
+        batch = _FAST_LINK(payload)
+    except _FAST_REFUSED:
+        return event_rows(decode_link_batch(payload)["events"])
+    return [(ev.event, ev.t, ev.seq, ev.delay) for ev in batch.events]
+
+
+def event_rows(events: Iterable[Any]) -> list[LinkEventRow]:
+    """The rows of :func:`link_event_rows` from decoded events (maps)."""
+    return [(ev["event"], ev["t"], ev["seq"], ev.get("delay")) for ev in events]
 
 
 #: Longest time an agent keeps a robot's routine link events for their batch [s]

@@ -33,6 +33,9 @@ MAGIC = b"\x89MCAP0\r\n"
 _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _ATTACHMENT, _METADATA, _DATA_END = (
     0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x09, 0x0C, 0x0F)
 
+_BLOCK = 1 << 20  # bytes read at a time
+#: The records :class:`_Walker` reads (indexes, statistics, summary offsets, data end are skipped).
+_WALKED = frozenset((_HEADER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _ATTACHMENT, _METADATA))
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQI")  # message start, end, uncompressed size, uncompressed crc
@@ -48,7 +51,13 @@ class McapFormatError(ValueError):
 
 
 class ScanSink(Protocol):
-    """Receives the records of a file, in file order (messages inside chunks in chunk order)."""
+    """Receives the records of a file, in file order (messages inside chunks in chunk order).
+
+    A sink whose class also has ``message_batch(messages)`` receives each run of consecutive
+    message records of a chunk at once instead, as a list of ``(channel_id, sequence,
+    log_time_ns, publish_time_ns, data)`` tuples (a call per message is a tenth of a 100-robot
+    log's reading time); the other records still come one by one, in order between the runs.
+    """
 
     def header(self, profile: str, library: str) -> None: ...
     def schema(self, schema_id: int, name: str, encoding: str, data: bytes) -> None: ...
@@ -112,9 +121,15 @@ class _Walker:
     def __init__(self, sink: ScanSink) -> None:
         self.sink = sink
         self.messages = 0
+        # looked up on the class: a sink's __getattr__ must not turn into a batch method
+        batch = getattr(type(sink), "message_batch", None)
+        self.batch = None if batch is None else batch.__get__(sink)
 
     def records(self, buf: bytes) -> None:
         """Every record of a decompressed chunk (messages, schemas, channels)."""
+        if self.batch is not None:
+            self._batched_records(buf)
+            return
         sink_message = self.sink.message
         head, mhead = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
         pos, end, n = 0, len(buf), 0
@@ -134,6 +149,43 @@ class _Walker:
                 self.record(op, buf, body, nxt)
             pos = nxt
         self.messages += n
+
+    def _batched_records(self, buf: bytes) -> None:
+        """:meth:`records` for a batch sink: the runs of messages between other records, each
+        delivered before the next record is walked (and before a damaged one raises)."""
+        batch_sink = self.batch
+        head, mhead = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+        pos, end = 0, len(buf)
+        run: list[tuple[int, int, int, int, bytes]] = []
+        append = run.append
+        try:
+            while pos < end:
+                if pos + 9 > end:
+                    raise McapFormatError("record header runs past its chunk")
+                op, length = head(buf, pos)
+                body = pos + 9
+                nxt = body + length
+                if nxt > end:
+                    raise McapFormatError("record runs past its chunk")
+                if op == _MESSAGE:
+                    channel_id, sequence, log_time, publish_time = mhead(buf, body)
+                    append((channel_id, sequence, log_time, publish_time, buf[body + 22:nxt]))
+                else:
+                    if run:
+                        done, run = run, []
+                        append = run.append
+                        self.messages += len(done)
+                        batch_sink(done)
+                    self.record(op, buf, body, nxt)
+                pos = nxt
+        except (McapFormatError, struct.error):
+            if run:  # what came before the damage is delivered, as record by record
+                self.messages += len(run)
+                batch_sink(run)
+            raise
+        if run:
+            self.messages += len(run)
+            batch_sink(run)
 
     def record(self, op: int, buf, pos: int, end: int) -> None:
         sink = self.sink
@@ -196,38 +248,49 @@ def scan_mcap(path: str | os.PathLike[str], sink: ScanSink,
     complete = False
     next_progress = progress_every
     with open(path, "rb") as f:
-        if f.read(len(MAGIC)) != MAGIC:
-            return ScanResult(False, "not an MCAP file (bad magic)", f.tell(), 0)
-        offset = len(MAGIC)
-        read = f.read
+        # read in blocks, the records walked in memory: most top-level records are message indexes
+        # (one per channel per chunk), skipped by their length without a read call each. (Not
+        # mapped: a writer that cuts its failed chunk off would fault a mapped reader.)
+        buf = f.read(_BLOCK)
+        if buf[:len(MAGIC)] != MAGIC:
+            return ScanResult(False, "not an MCAP file (bad magic)", min(len(buf), len(MAGIC)), 0)
+        base, pos = 0, len(MAGIC)  # file offset of buf[0]; the next record's index in buf
+        head = _RECORD_HEAD.unpack_from
         while True:
-            head = read(9)
-            if not head:
+            if pos + 9 > len(buf):
+                buf, base, pos = buf[pos:] + f.read(_BLOCK), base + pos, 0
+            offset = base + pos
+            if pos >= len(buf):
                 error = "no footer"
                 break
-            if len(head) < 9:
+            if pos + 9 > len(buf):
                 error = f"incomplete record header at byte {offset}"
                 break
-            op, length = _RECORD_HEAD.unpack(head)
+            op, length = head(buf, pos)
             if length > MAX_RECORD:
                 error = f"record at byte {offset} claims {length} bytes"
                 break
-            body = read(length)
-            if len(body) < length:
-                error = f"incomplete record at byte {offset} ({len(body)} of {length} bytes)"
-                break
+            body, end = pos + 9, pos + 9 + length
+            if end + len(MAGIC) > len(buf):  # the record (and a magic after a footer) not all in the block
+                buf = buf[pos:] + f.read(max(_BLOCK, end + len(MAGIC) - len(buf)))
+                base, body, end, pos = base + pos, 9, 9 + length, 0
+                if end > len(buf):
+                    error = f"incomplete record at byte {offset} ({len(buf) - body} of {length} bytes)"
+                    break
             if op == _FOOTER:
                 complete = True
-                offset += 9 + length
-                if read(len(MAGIC)) == MAGIC:
+                offset = base + end
+                if buf[end:end + len(MAGIC)] == MAGIC:
                     offset += len(MAGIC)
                 break
-            try:
-                walker.record(op, body, 0, length)
-            except (McapFormatError, struct.error, UnicodeDecodeError) as exc:
-                error = f"damaged record at byte {offset} ({type(exc).__name__}: {exc})"
-                break
-            offset += 9 + length
+            if op in _WALKED:  # each record on its own bytes, so nothing reads past its end
+                try:
+                    walker.record(op, buf[body:end], 0, length)
+                except (McapFormatError, struct.error, UnicodeDecodeError) as exc:
+                    error = f"damaged record at byte {offset} ({type(exc).__name__}: {exc})"
+                    break
+            pos = end
+            offset = base + end
             if progress is not None and offset >= next_progress:
                 progress(offset)
                 next_progress = offset + progress_every

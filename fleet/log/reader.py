@@ -201,9 +201,8 @@ class FleetLog:
                 self.attachment(name, media_type, data, 0)
             for topic, ch in contents.channels.items():
                 self._route_for(topic, ch.message_encoding)
-            for msg in contents.messages:
-                self._handle(self._route_for(msg.topic, msg.encoding), msg.log_time_s, msg.publish_time_s,
-                             msg.data, msg)
+            self._handle_many([(self._route_for(msg.topic, msg.encoding), msg.log_time_s, msg.publish_time_s,
+                                 msg.data, msg) for msg in contents.messages])
         self.robots = dict(sorted(self.robots.items()))
 
     # -------------------------------------------------------------- the scan sink
@@ -228,16 +227,25 @@ class FleetLog:
         self._routes[channel_id] = self._route_for(topic, message_encoding)
 
     def message(self, channel_id: int, sequence: int, log_time_ns: int, publish_time_ns: int, data: bytes) -> None:
-        route = self._routes.get(channel_id)
-        if route is None:
-            self.undecodable += 1
+        self.message_batch([(channel_id, sequence, log_time_ns, publish_time_ns, data)])
+
+    def message_batch(self, messages: list[tuple[int, int, int, int, bytes]]) -> None:
+        """A run of message records of a chunk (:class:`fleet.log.mcapscan.ScanSink`)."""
+        get = self._routes.get
+        if not self._collect:
+            self._handle_many([(get(cid), log_ns * 1e-9, pub_ns * 1e-9, data, None)
+                               for cid, _, log_ns, pub_ns, data in messages])
             return
-        log_t = log_time_ns * 1e-9
-        msg = None
-        if self._collect:
-            msg = LoggedMessage(route.topic, log_t, publish_time_ns * 1e-9, data, route.encoding, sequence)
-            self.contents.messages.append(msg)
-        self._handle(route, log_t, publish_time_ns * 1e-9, data, msg)
+        items = []
+        kept = self.contents.messages
+        for cid, sequence, log_ns, pub_ns, data in messages:
+            route = get(cid)
+            msg = None
+            if route is not None:
+                msg = LoggedMessage(route.topic, log_ns * 1e-9, pub_ns * 1e-9, data, route.encoding, sequence)
+                kept.append(msg)
+            items.append((route, log_ns * 1e-9, pub_ns * 1e-9, data, msg))
+        self._handle_many(items)
 
     def attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int) -> None:
         if name in (CONFIG_ATTACHMENT, SUMMARY_ATTACHMENT) or self.keep_messages:
@@ -284,7 +292,7 @@ class FleetLog:
             route = _Route(topic, encoding, "estop", topic.split("/")[1], None)
         else:
             route = _Route(topic, encoding, "other", None, None)
-        route.handler = getattr(self, "_on_" + route.kind)
+        route.handler = getattr(self, "_on_" + route.kind, None)  # the robots' kinds: _handle_many
         self._attach_digest(route)
         self._by_topic[topic] = route
         return route
@@ -310,44 +318,53 @@ class FleetLog:
             tally = self.tallies[rid] = _RobotTally()
         return tally
 
-    def _handle(self, route: _Route, log_t: float, pub_t: float, data: bytes, msg: LoggedMessage | None) -> None:
-        stats = route.stats
-        stats[0] += 1
-        if log_t > stats[2]:
-            stats[2] = log_t
-        if log_t < stats[1]:
-            stats[1] = log_t
-        if self._digest is None and route.kind != "other":
-            self._digest_missed = True  # a run message before the configuration: digest() reads again
-        try:
-            route.handler(route, log_t, pub_t, data)
-        except WireError:
-            self.undecodable += 1
-            return
-        if msg is not None and route.kept is not None:
-            route.kept.append(msg)
+    def _handle_many(self, items: list[tuple[_Route | None, float, float, bytes, LoggedMessage | None]]) -> None:
+        """Each message in order: ``(route, log time, publish time, payload, kept message)``, the
+        route None for a channel never defined. The robots' kinds are handled here, inline (a
+        100-robot log is 95 % of them), the controller's through their route's handler."""
+        no_digest = self._digest is None
+        nan = math.nan
+        command_fields, truth_fields, link_event_rows = wire.command_fields, wire.truth_fields, wire.link_event_rows
+        for route, log_t, pub_t, data, msg in items:
+            if route is None:
+                self.undecodable += 1
+                continue
+            stats = route.stats
+            stats[0] += 1
+            if log_t > stats[2]:
+                stats[2] = log_t
+            if log_t < stats[1]:
+                stats[1] = log_t
+            kind = route.kind
+            if no_digest and kind != "other":
+                self._digest_missed = True  # a run message before the configuration: digest() reads again
+            try:
+                if kind == "cmd":
+                    seq, stamp, _, _ = command_fields(data)
+                    route.account.on_command(seq, stamp)
+                elif kind == "state":
+                    tally = route.tally
+                    tally.states += 1
+                    tally.state_delays.add(log_t - pub_t)
+                    if route.digest is not None:
+                        route.digest.on_state(route.robot, stamp_of(data, nan))
+                elif kind == "truth":
+                    route.tally.truth += 1
+                    digest = route.digest
+                    if digest is not None and digest.ground_truth:
+                        stamp, x, y, theta, _, _ = truth_fields(data)
+                        digest.on_truth(route.robot, stamp, x, y, theta)
+                elif kind == "link":
+                    route.account.on_event_rows(link_event_rows(data))
+                else:
+                    route.handler(route, log_t, pub_t, data)
+            except WireError:
+                self.undecodable += 1
+                continue
+            if msg is not None and route.kept is not None:
+                route.kept.append(msg)
 
-    # one handler per kind of channel (chosen once per channel)
-    def _on_cmd(self, route: _Route, log_t: float, pub_t: float, data: bytes) -> None:
-        seq, stamp, _, _ = wire.command_fields(data)
-        route.account.on_command(seq, stamp)
-
-    def _on_link(self, route: _Route, log_t: float, pub_t: float, data: bytes) -> None:
-        route.account.on_event_rows(wire.link_event_rows(data))
-
-    def _on_state(self, route: _Route, log_t: float, pub_t: float, data: bytes) -> None:
-        tally = route.tally
-        tally.states += 1
-        tally.state_delays.add(log_t - pub_t)
-        if route.digest is not None:
-            route.digest.on_state(route.robot, stamp_of(data, math.nan))
-
-    def _on_truth(self, route: _Route, log_t: float, pub_t: float, data: bytes) -> None:
-        route.tally.truth += 1
-        if route.digest is not None and route.digest.ground_truth:
-            stamp, x, y, theta, _, _ = wire.truth_fields(data)
-            route.digest.on_truth(route.robot, stamp, x, y, theta)
-
+    # one handler per kind of the controller's channels (chosen once per channel)
     def _json(self, data: bytes) -> Any:
         # orjson first: a 100-robot tick's diagnostics record is 0.4 ms through json.loads, a
         # fifth of that through orjson; the standard library still reads what orjson refuses
@@ -490,9 +507,8 @@ class FleetLog:
                                              dict(self.contents.channels), [],
                                              {CONFIG_ATTACHMENT: self.contents.attachments[CONFIG_ATTACHMENT]},
                                              dict(self.contents.metadata)), keep_messages=False)
-                for msg in self.contents.messages:
-                    again._handle(again._route_for(msg.topic, msg.encoding), msg.log_time_s,
-                                  msg.publish_time_s, msg.data, None)
+                again._handle_many([(again._route_for(msg.topic, msg.encoding), msg.log_time_s,
+                                     msg.publish_time_s, msg.data, None) for msg in self.contents.messages])
             else:
                 again = _scan(self.path, None, keep_messages=False)
             if again._digest is None:

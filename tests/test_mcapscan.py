@@ -133,3 +133,78 @@ def test_read_messages_reports_truncation_and_keeps_the_prefix(tmp_path):
            for m in contents.messages]
     assert got == ref[:len(got)] and len(got) > 0
     assert contents.channels["fleet/lab/robot/1/state"].schema == {"type": "object"}
+
+
+class BatchCollect(Collect):
+    """A sink taking the messages in runs (scan_mcap's batch interface)."""
+
+    def __init__(self):
+        super().__init__()
+        self.runs = 0
+
+    def message_batch(self, messages):
+        self.runs += 1
+        for m in messages:
+            self.message(*m)
+
+
+def _cut_outcomes(data: bytes, tmp_path, sink_type, cuts):
+    out = []
+    for cut in cuts:
+        path = tmp_path / "c.mcap"
+        path.write_bytes(data[:cut])
+        sink = sink_type()
+        result = scan_mcap(path, sink)
+        out.append((result.complete, result.error, result.bytes_read, result.messages, sink.messages,
+                    sorted(sink.attachments), sink.metadata))
+    return out
+
+
+@pytest.mark.parametrize("block", [None, 7, 300])
+def test_runs_of_messages_and_any_read_block_give_the_same_scan(tmp_path, monkeypatch, block):
+    import fleet.log.mcapscan as mcapscan
+
+    data = _write(CompressionType.ZSTD, chunk_size=2048)
+    cuts = [len(data), *range(8, len(data), 89)]
+    reference = _cut_outcomes(data, tmp_path, Collect, cuts)  # record by record, 1 MiB blocks
+    if block is not None:  # records and chunks across block ends
+        monkeypatch.setattr(mcapscan, "_BLOCK", block)
+    sink = BatchCollect()
+    scan_mcap(_path(tmp_path, data), sink)
+    assert sink.runs > 3 and len(sink.messages) > 600
+    assert _cut_outcomes(data, tmp_path, BatchCollect, cuts) == reference
+    assert reference[0][0] and len({r[3] for r in reference}) > 5
+
+
+def _path(tmp_path, data: bytes):
+    path = tmp_path / "b.mcap"
+    path.write_bytes(data)
+    return path
+
+
+def test_a_damaged_record_inside_a_chunk_keeps_the_runs_before_it(tmp_path):
+    buf = io.BytesIO()
+    w = Writer(buf, chunk_size=1 << 20, compression=CompressionType.NONE, enable_crcs=False)
+    w.start("fleet", "test")
+    cid = w.register_channel("/a", "json", 0)
+    for i in range(50):
+        w.add_message(cid, log_time=i, publish_time=i, data=b"%d" % i, sequence=i)
+    w.finish()
+    data = bytearray(buf.getvalue())
+    pos = 8
+    while True:  # the chunk, then its 21st message record: its length made to run past the chunk
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            break
+        pos += 9 + length
+    records, before = pos + 9 + 28 + 4 + 8, 0
+    for _ in range(20):
+        before += data[records] == 0x05  # message records (the chunk starts with the channel's)
+        records += 9 + struct.unpack_from("<Q", data, records + 1)[0]
+    struct.pack_into("<Q", data, records + 1, 1 << 24)
+    outcomes = []
+    for sink in (Collect(), BatchCollect()):
+        result = scan_mcap(_path(tmp_path, bytes(data)), sink)
+        outcomes.append((result.complete, result.error, result.messages, sink.messages))
+    assert outcomes[0] == outcomes[1]
+    assert "damaged" in outcomes[0][1] and outcomes[0][2] == before == len(outcomes[0][3]) > 15

@@ -133,22 +133,24 @@ class _Walker:
         sink_message = self.sink.message
         head, mhead = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
         pos, end, n = 0, len(buf), 0
-        while pos < end:
-            if pos + 9 > end:
-                raise McapFormatError("record header runs past its chunk")
-            op, length = head(buf, pos)
-            body = pos + 9
-            nxt = body + length
-            if nxt > end:
-                raise McapFormatError("record runs past its chunk")
-            if op == _MESSAGE:
-                channel_id, sequence, log_time, publish_time = mhead(buf, body)
-                sink_message(channel_id, sequence, log_time, publish_time, buf[body + 22:nxt])
-                n += 1
-            else:
-                self.record(op, buf, body, nxt)
-            pos = nxt
-        self.messages += n
+        try:
+            while pos < end:
+                if pos + 9 > end:
+                    raise McapFormatError("record header runs past its chunk")
+                op, length = head(buf, pos)
+                body = pos + 9
+                nxt = body + length
+                if nxt > end:
+                    raise McapFormatError("record runs past its chunk")
+                if op == _MESSAGE:
+                    channel_id, sequence, log_time, publish_time = mhead(buf, body)
+                    sink_message(channel_id, sequence, log_time, publish_time, buf[body + 22:nxt])
+                    n += 1
+                else:
+                    self.record(op, buf, body, nxt)
+                pos = nxt
+        finally:  # those delivered before a damaged record count too
+            self.messages += n
 
     def _batched_records(self, buf: bytes) -> None:
         """:meth:`records` for a batch sink: the runs of messages between other records, each
@@ -251,7 +253,7 @@ def scan_mcap(path: str | os.PathLike[str], sink: ScanSink,
         # read in blocks, the records walked in memory: most top-level records are message indexes
         # (one per channel per chunk), skipped by their length without a read call each. (Not
         # mapped: a writer that cuts its failed chunk off would fault a mapped reader.)
-        buf = f.read(_BLOCK)
+        buf = f.read(max(_BLOCK, 64))
         if buf[:len(MAGIC)] != MAGIC:
             return ScanResult(False, "not an MCAP file (bad magic)", min(len(buf), len(MAGIC)), 0)
         base, pos = 0, len(MAGIC)  # file offset of buf[0]; the next record's index in buf

@@ -191,7 +191,7 @@ def test_digest_memory_does_not_grow_with_the_run(lab):
         digest.trajectory()
 
 
-@pytest.mark.parametrize("feed", ["add", "extend"])
+@pytest.mark.parametrize("feed", ["add", "extend", "extend, read between"])
 def test_quantiles_keep_every_stride_th_value_of_the_whole_run(feed):
     """The bounded sample is, whatever the pieces it is fed in, the values whose count is a
     multiple of a power-of-two stride (between CAP/2 and CAP of them), with the exact count,
@@ -211,6 +211,8 @@ def test_quantiles_keep_every_stride_th_value_of_the_whole_run(feed):
         else:
             q.extend(piece)
         i += len(piece)
+        if feed == "extend, read between":  # a read takes the pending values in at any point
+            assert (q.n, q.last) == (i, values[i - 1])
     kept = q.values
     stride = int(kept[1] - kept[0])
     assert stride == 8 and stride & (stride - 1) == 0

@@ -61,54 +61,79 @@ class Quantiles:
     """
 
     CAP = 2048
+    #: Values taken in before they are sampled into the buffer: an add is an append (a log's
+    #: reader adds a million values), the sampling done a run at a time. Reading flushes them.
+    PENDING = 128
 
-    __slots__ = ("_buf", "n", "max", "last", "_stride")
+    __slots__ = ("_buf", "_n", "_max", "_last", "_stride", "_pending")
 
     def __init__(self) -> None:
         self._buf = array("d")
-        self.n = 0
-        self.max = -math.inf
-        self.last: float | None = None  # the latest value (a live view shows it)
+        self._n = 0
+        self._max = -math.inf
+        self._last: float | None = None
         self._stride = 1
+        self._pending = array("d")
 
     def add(self, x: float) -> None:
-        n = self.n
-        self.n = n + 1
-        self.last = x
-        if x > self.max:
-            self.max = x
-        if n % self._stride == 0:
-            buf = self._buf
-            buf.append(x)
-            if len(buf) >= self.CAP:
-                self._buf = buf[::2]
-                self._stride *= 2
+        pending = self._pending
+        pending.append(x)
+        if len(pending) >= self.PENDING:
+            self._flush()
 
     def extend(self, xs: Iterable[float]) -> None:
-        """:meth:`add` of every value, in order (what is kept is the same), by slices: the
-        values kept between two halvings of the buffer are every stride-th one."""
-        xs = xs if isinstance(xs, list) else list(xs)
+        """:meth:`add` of every value, in order."""
+        pending = self._pending
+        pending.extend(xs)
+        if len(pending) >= self.PENDING:
+            self._flush()
+
+    @property
+    def n(self) -> int:
+        """How many values were added."""
+        if self._pending:
+            self._flush()
+        return self._n
+
+    @property
+    def max(self) -> float:
+        """The largest value added (-inf before the first; a NaN is never the largest)."""
+        if self._pending:
+            self._flush()
+        return self._max
+
+    @property
+    def last(self) -> float | None:
+        """The latest value (a live view shows it); None before the first."""
+        if self._pending:
+            self._flush()
+        return self._last
+
+    def _flush(self) -> None:
+        """The pending values into the buffer, as one add each would have kept them, by slices:
+        the values kept between two halvings of the buffer are every stride-th one."""
+        xs, self._pending = self._pending, array("d")
         size = len(xs)
         if not size:
             return
-        self.last = xs[-1]
+        self._last = xs[-1]
         top = max(xs)
         if top != top:  # a NaN never becomes the maximum (nor does max() skip it)
             top = max((x for x in xs if x == x), default=-math.inf)
-        if top > self.max:
-            self.max = top
+        if top > self._max:
+            self._max = top
         i = 0
         while i < size:
             stride, buf = self._stride, self._buf
-            first = i + (-self.n) % stride  # the next value kept: the one whose count is a multiple of stride
+            first = i + (-self._n) % stride  # the next value kept: the one whose count is a multiple of stride
             room = self.CAP - len(buf)
             fill = first + (room - 1) * stride  # the value that fills the buffer
             if fill >= size:
                 buf.extend(xs[first:size:stride])
-                self.n += size - i
+                self._n += size - i
                 return
             buf.extend(xs[first:fill + 1:stride])
-            self.n += fill + 1 - i
+            self._n += fill + 1 - i
             self._buf = buf[::2]
             self._stride = stride * 2
             i = fill + 1
@@ -116,11 +141,15 @@ class Quantiles:
     @property
     def values(self) -> np.ndarray:
         """The values kept (all of them up to CAP), in arrival order."""
+        if self._pending:
+            self._flush()
         return np.frombuffer(self._buf, float).copy()
 
     @property
     def exact(self) -> bool:
         """True while every value is kept."""
+        if self._pending:
+            self._flush()
         return self._stride == 1
 
     def __len__(self) -> int:

@@ -262,12 +262,19 @@ class LinkAccount:
         # each distribution's values gathered in order and added at once (Quantiles.extend)
         link_delays, path_delays, state_delays, delivery_delays = [], [], [], []
         delivered = dropped = seen = reported = states_ok = 0
+        # _mark's common case inline for the three routine events (a seq already in the flags)
+        n_cmd, n_state = len(cmd), len(state)
         for name, t, seq, delay in rows:
             kinds[name] = kinds.get(name, 0) + 1
             if name == "delayed":
                 if delay is not None:
                     link_delays.append(delay)
-                old = _mark(cmd, seq, _DELAYED)
+                if 0 <= seq < n_cmd:
+                    old = cmd[seq]
+                    cmd[seq] = old | _DELAYED
+                else:
+                    old = _mark(cmd, seq, _DELAYED)
+                    n_cmd = len(cmd)
                 if old >= 0 and not old & _DELAYED:
                     if old & _SENT:
                         delivered += 1
@@ -278,7 +285,12 @@ class LinkAccount:
                         if ring_seq[slot] == seq:
                             path_delays.append(t + delay - ring_stamp[slot])
             elif name == "state_delayed":
-                old = _mark(state, seq, _STATE_OK)
+                if 0 <= seq < n_state:
+                    old = state[seq]
+                    state[seq] = old | _STATE_OK
+                else:
+                    old = _mark(state, seq, _STATE_OK)
+                    n_state = len(state)
                 if old >= 0 and not old & _STATE_OK:
                     states_ok += 1
                     if not old & _STATE_LOST:
@@ -286,7 +298,12 @@ class LinkAccount:
                 if delay is not None:
                     state_delays.append(delay)
             elif name == "delivered":
-                old = _mark(cmd, seq, _DELIVERED)
+                if 0 <= seq < n_cmd:
+                    old = cmd[seq]
+                    cmd[seq] = old | _DELIVERED
+                else:
+                    old = _mark(cmd, seq, _DELIVERED)
+                    n_cmd = len(cmd)
                 if old >= 0 and not old & _DELIVERED:
                     if seq < self._max_delivered:
                         self.reordered += 1
@@ -300,6 +317,7 @@ class LinkAccount:
                             self.delivered_series.append((ring_stamp[slot], delay))
             elif name == "dropped":
                 old = _mark(cmd, seq, _DROPPED)
+                n_cmd = len(cmd)
                 if old >= 0 and not old & _DROPPED:
                     dropped += 1
                     if not old & _DELAYED:
@@ -308,6 +326,7 @@ class LinkAccount:
                     self.event_times["dropped"].append(t)
             elif name == "state_dropped":
                 old = _mark(state, seq, _STATE_LOST)
+                n_state = len(state)
                 if old >= 0 and not old & (_STATE_OK | _STATE_LOST):
                     reported += 1
             elif name == "rejected":

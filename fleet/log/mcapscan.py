@@ -38,6 +38,7 @@ _BLOCK = 1 << 20  # bytes read at a time
 _WALKED = frozenset((_HEADER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _ATTACHMENT, _METADATA))
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_MESSAGE_RECORD_HEAD = struct.Struct("<BQHIQQ")  # both, for a message record
 _CHUNK_HEAD = struct.Struct("<QQQI")  # message start, end, uncompressed size, uncompressed crc
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
@@ -156,12 +157,22 @@ class _Walker:
         """:meth:`records` for a batch sink: the runs of messages between other records, each
         delivered before the next record is walked (and before a damaged one raises)."""
         batch_sink = self.batch
-        head, mhead = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+        head, mhead, both = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from, _MESSAGE_RECORD_HEAD.unpack_from
         pos, end = 0, len(buf)
+        whole = end - _MESSAGE_RECORD_HEAD.size  # up to here a message record's head fits in the chunk
         run: list[tuple[int, int, int, int, bytes]] = []
         append = run.append
         try:
             while pos < end:
+                if pos <= whole:  # both heads in one unpack (a message record is the common case)
+                    op, length, channel_id, sequence, log_time, publish_time = both(buf, pos)
+                    nxt = pos + 9 + length
+                    if nxt > end:
+                        raise McapFormatError("record runs past its chunk")
+                    if op == _MESSAGE:
+                        append((channel_id, sequence, log_time, publish_time, buf[pos + 31:nxt]))
+                        pos = nxt
+                        continue
                 if pos + 9 > end:
                     raise McapFormatError("record header runs past its chunk")
                 op, length = head(buf, pos)

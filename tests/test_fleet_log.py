@@ -451,3 +451,26 @@ def test_export_foxglove_of_a_real_lab_run(real_log, tmp_path, capsys):
     assert sum(1 for topic, _ in messages if topic == "/fleet/scene") == ticks == 30
     for topic, msg in messages:
         check(SCHEMAS[topic], msg)
+
+
+@pytest.mark.parametrize("record", [
+    b'{"tick": 3, "lateness_s": 0.002, "missed": 0, "compute_s": 0.001, "saturated": [true, false],'
+    b' "state_ages": [0.05, null], "foreign_ctl": {}, "distance_errors": [1.0, 2.0], "poses": [[0, 1, 2]]}',
+    b'{"tick": 4, "saturated": "not a list", "extra": {"deep": [1, {"x": null}]}}',
+    b'{"lateness_s": NaN, "tick": 5}',  # not JSON: the standard library's reading (NaN) stays
+    b'{"tick": 123456789012345678901234567890}',
+    b'[1, 2]', b'{}',
+])
+def test_the_diagnostics_fields_the_digest_reads_are_the_whole_records(record):
+    import json
+
+    from fleet.log.reader import FleetLog, _DiagnosticsFields
+
+    whole = json.loads(record)
+    fields = FleetLog(keep_messages=False)._diagnostics_fields(record)
+    if isinstance(whole, dict):  # what the digest reads (dict.get: absent is None)
+        for name in _DiagnosticsFields.__struct_fields__:
+            a, b = fields.get(name), whole.get(name)
+            assert a == b or (a != a and b != b), name
+    else:
+        assert fields == whole

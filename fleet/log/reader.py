@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import msgspec
 import numpy as np
 import orjson
 import yaml
@@ -117,6 +118,22 @@ class RunWindow:
     law: str
     compute_s: float
     source: str
+
+
+class _DiagnosticsFields(msgspec.Struct):
+    """What :meth:`fleet.log.digest.RunDigest.on_diagnostics` reads of a diagnostics record (any
+    JSON value; a field absent is None, as ``dict.get`` gives it)."""
+
+    tick: Any = None
+    lateness_s: Any = None
+    missed: Any = None
+    compute_s: Any = None
+    saturated: Any = None
+    state_ages: Any = None
+    foreign_ctl: Any = None
+
+
+_DIAGNOSTICS_FIELDS = msgspec.json.Decoder(_DiagnosticsFields).decode
 
 
 class _Route:
@@ -378,6 +395,16 @@ class FleetLog:
         except ValueError:
             raise WireError("not JSON") from None
 
+    def _diagnostics_fields(self, data: bytes) -> Any:
+        """The fields of a diagnostics record that the digest and the lateness read, the others
+        skipped unparsed (a 100-robot record is 46 kB of per-edge and per-robot lists: a third of
+        the time of parsing it all); what the typed decoder refuses goes through :meth:`_json`."""
+        try:
+            fields = _DIAGNOSTICS_FIELDS(data)
+        except msgspec.DecodeError:
+            return self._json(data)
+        return {name: getattr(fields, name) for name in _DiagnosticsFields.__struct_fields__}
+
     def _on_events(self, route: _Route, log_t: float, pub_t: float, data: bytes) -> None:
         obj = self._json(data)
         if self.keep_messages or (isinstance(obj, dict) and obj.get("event") == "stop"):
@@ -386,7 +413,7 @@ class FleetLog:
             route.digest.on_event(obj)
 
     def _on_diagnostics(self, route: _Route, log_t: float, pub_t: float, data: bytes) -> None:
-        obj = self._json(data)
+        obj = self._json(data) if self.keep_messages else self._diagnostics_fields(data)
         if isinstance(obj, dict):
             late = obj.get("lateness_s")
             if _finite(late):

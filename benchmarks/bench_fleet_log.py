@@ -21,7 +21,11 @@ the log (messages / median time).
 ``--logs A.mcap,B.mcap`` measures recorded logs instead (e.g. a 300 s and a 30 min run of 100
 robots): ``fleet-log summary`` and ``fleet-log info`` as processes, R times each, with their
 median wall time, messages per second and peak memory (the child's maximum resident set, from
-``wait4``), so memory can be compared across log lengths.
+``wait4``), so memory can be compared across log lengths. The children write byte-code caches as
+an installed package has them (``PYTHONDONTWRITEBYTECODE`` is dropped from their environment;
+one warm-up run each, not counted), so start-up is a user's. ``--baseline DIR``: the same
+commands from another checkout (e.g. ``git worktree add /tmp/base <commit>``), alternated run by
+run with this one, a row each.
 """
 
 from __future__ import annotations
@@ -56,12 +60,14 @@ def timed(fn) -> float:
     return time.perf_counter() - start
 
 
-def run_cli(args: list[str]) -> tuple[float, float]:
-    """Wall time [s] and peak resident memory [MB] of ``python -m fleet.cli.log ARGS``."""
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+def run_cli(args: list[str], root: Path = REPO) -> tuple[float, float]:
+    """Wall time [s] and peak resident memory [MB] of ``python -m fleet.cli.log ARGS`` from the
+    checkout at ``root``."""
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     start = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "fleet.cli.log", *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, env=env)
+                            stderr=subprocess.PIPE, env=env, cwd=root)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
     if os.waitstatus_to_exitcode(status) != 0:
@@ -69,7 +75,7 @@ def run_cli(args: list[str]) -> tuple[float, float]:
     return wall, usage.ru_maxrss / 1024
 
 
-def bench_logs(paths: list[str], repeats: int) -> int:
+def bench_logs(paths: list[str], repeats: int, baseline: str | None = None) -> int:
     from fleet.log.mcapscan import scan_mcap
 
     class Count:  # a scan sink that only counts messages
@@ -83,18 +89,27 @@ def bench_logs(paths: list[str], repeats: int) -> int:
         def message(self, *a):
             Count.n += 1
 
-    print(f"| log | size | messages | command | median s | messages/s | peak memory |  ({repeats} runs)")
-    print("|---|---:|---:|---|---:|---:|---:|")
+    roots = {"this checkout": REPO}
+    if baseline:
+        roots["baseline " + Path(baseline).name] = Path(baseline).resolve()
+    print(f"| log | size | messages | command | code | median s | messages/s | peak memory |  ({repeats} runs)")
+    print("|---|---:|---:|---|---|---:|---:|---:|")
     for path in paths:
         Count.n = 0
         scan_mcap(path, Count())
         n, size = Count.n, Path(path).stat().st_size / 1e6
         for command in ("summary", "info"):
-            runs = [run_cli([command, path]) for _ in range(repeats)]
-            wall = statistics.median(w for w, _ in runs)
-            mem = max(m for _, m in runs)
-            print(f"| {Path(path).name} | {size:.0f} MB | {n:,} | {command} | {wall:.1f} | {n / wall:,.0f} "
-                  f"| {mem:.0f} MB |")
+            runs: dict[str, list[tuple[float, float]]] = {name: [] for name in roots}
+            for root in roots.values():  # warm-up: byte-code caches written
+                run_cli([command, path], root)
+            for _ in range(repeats):
+                for name, root in roots.items():
+                    runs[name].append(run_cli([command, path], root))
+            for name, done in runs.items():
+                wall = statistics.median(w for w, _ in done)
+                mem = max(m for _, m in done)
+                print(f"| {Path(path).name} | {size:.0f} MB | {n:,} | {command} | {name} | {wall:.1f} "
+                      f"| {n / wall:,.0f} | {mem:.0f} MB |")
     return 0
 
 
@@ -105,9 +120,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default=str(REPO / "configs" / "lab.yaml"))
     parser.add_argument("--keep", help="also copy the synthesised log here")
     parser.add_argument("--logs", help="comma-separated recorded logs: fleet-log summary/info as processes")
+    parser.add_argument("--baseline", help="with --logs: another checkout's fleet-log, alternated with this one")
     args = parser.parse_args(argv)
     if args.logs:
-        return bench_logs(args.logs.split(","), args.repeats)
+        return bench_logs(args.logs.split(","), args.repeats, args.baseline)
 
     raw = yaml.safe_load(Path(args.config).read_text())
     raw["network"] = NETWORK

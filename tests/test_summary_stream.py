@@ -221,3 +221,46 @@ def test_quantiles_keep_every_stride_th_value_of_the_whole_run(feed):
     assert (q.n, q.max, q.last) == (n, n - 1.0, n - 1.0)
     q.extend([math.nan, -1.0])
     assert q.max == n - 1.0 and q.last == -1.0 and q.n == n + 2
+
+
+def _aligner_reference(robot_ids, reports):
+    """The aligner's intake one report at a time, in plain Python: what ``add_many`` must buffer."""
+    index = {rid: k for k, rid in enumerate(robot_ids)}
+    last, unwrap, prev, buf = {}, {}, {}, []
+    for rid, stamp, x, y, theta in reports:
+        k = index.get(rid)
+        if k is None or stamp < last.get(k, -math.inf):
+            continue
+        last[k] = stamp
+        if k in prev:
+            jump = theta - prev[k]
+            if jump > math.pi or jump < -math.pi:
+                unwrap[k] = unwrap.get(k, 0.0) - 2.0 * math.pi * round(jump / (2.0 * math.pi))
+        prev[k] = theta
+        buf.append((k, stamp, x, y, theta + unwrap.get(k, 0.0)))
+    return buf
+
+
+def test_reports_taken_in_batches_are_each_robots_own_in_order():
+    # batches with a robot's several reports, reports older than its newest, robots not in the
+    # formation and headings across +-pi: the buffer is the one-by-one intake's, to the bit, by
+    # robot in arrival order
+    rng = np.random.default_rng(8)
+    robots = (2, 5, 9)
+    reports = []
+    for i in range(400):
+        rid = int(rng.choice([2, 5, 9, 9, 4]))
+        stamp = 0.1 * i + (-1.0 if rng.random() < 0.1 else 0.0)  # some out of order
+        reports.append((rid, stamp, float(rng.normal()), float(rng.normal()), float(rng.uniform(-math.pi, math.pi))))
+    aligner = TruthAligner(robots)
+    i = 0
+    while i < len(reports):
+        batch = reports[i:i + int(rng.integers(1, 30))]
+        aligner.add_many(*zip(*batch))
+        i += len(batch)
+    got = np.frombuffer(aligner._buf, float).reshape(-1, 5)
+    want = np.array(_aligner_reference(robots, reports))
+    for k in range(len(robots)):
+        np.testing.assert_array_equal(got[got[:, 0] == k], want[want[:, 0] == k])
+    assert len(want) > 200 and np.ptp(want[:, 4]) > 4 * math.pi  # headings were unwrapped
+    assert aligner.held().tolist() == np.bincount(want[:, 0].astype(int), minlength=3).tolist()

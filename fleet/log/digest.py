@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from array import array
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -136,7 +136,8 @@ class RunDigest:
         """:meth:`received` of each sample, in order."""
         topics = self._topics
         state, truth, link = wire.STATE, wire.TRUTH, wire.LINK
-        on_state, on_truth, on_link = self.on_state, self.on_truth, self.on_link
+        on_state, on_link = self.on_state, self.on_link
+        t_rid, t_stamp, t_x, t_y, t_theta = truths = ([], [], [], [], [])  # ground truth taken in at once
         for item in items:
             where = topics.get(item.key)
             if where is None:
@@ -148,12 +149,18 @@ class RunDigest:
                     on_state(rid, message.stamp if message is not None else stamp_of(item.payload, math.nan))
                 elif leaf == truth:
                     tr = message if message is not None else wire.decode_truth(item.payload)
-                    on_truth(rid, tr.stamp, tr.x, tr.y, tr.theta)
+                    t_rid.append(rid)
+                    t_stamp.append(tr.stamp)
+                    t_x.append(tr.x)
+                    t_y.append(tr.y)
+                    t_theta.append(tr.theta)
                 elif leaf == link:
                     batch = message if message is not None else wire.decode_link_batch(item.payload)
                     on_link(rid, batch["events"])
             except WireError:
                 self.undecodable += 1
+        if t_rid:
+            self.on_truths(*truths)
 
     # the records, decoded (a log reader decodes each payload once and hands it here)
     def on_command(self, robot_id: int, seq: int, stamp: float) -> None:
@@ -172,8 +179,13 @@ class RunDigest:
             self.undecodable += 1
 
     def on_truth(self, robot_id: int, stamp: float, x: float, y: float, theta: float) -> None:
+        self.on_truths((robot_id,), (stamp,), (x,), (y,), (theta,))
+
+    def on_truths(self, robot_ids: Sequence[int], stamps: Sequence[float], xs: Sequence[float],
+                  ys: Sequence[float], thetas: Sequence[float]) -> None:
+        """Ground-truth reports, in order (:meth:`fleet.log.summary.TruthAligner.add_many`)."""
         if self.ground_truth:
-            self.aligner.add(robot_id, stamp, x, y, theta)
+            self.aligner.add_many(robot_ids, stamps, xs, ys, thetas)
 
     def on_link(self, robot_id: int, events: list) -> None:
         account = self.links.get(robot_id)

@@ -342,6 +342,10 @@ class FleetLog:
         no_digest = self._digest is None
         nan = math.nan
         command_fields, truth_fields, link_event_rows = wire.command_fields, wire.truth_fields, wire.link_event_rows
+        # ground truth for the digest, taken in at once (before a controller's record, which may
+        # reduce what the digest holds, and at the end)
+        t_rid, t_stamp, t_x, t_y, t_theta = truths = ([], [], [], [], [])
+        truth_digest = self._digest if self._digest is not None and self._digest.ground_truth else None
         for route, log_t, pub_t, data, msg in items:
             if route is None:
                 self.undecodable += 1
@@ -367,19 +371,28 @@ class FleetLog:
                         route.digest.on_state(route.robot, stamp_of(data, nan))
                 elif kind == "truth":
                     route.tally.truth += 1
-                    digest = route.digest
-                    if digest is not None and digest.ground_truth:
+                    if route.digest is not None and truth_digest is not None:
                         stamp, x, y, theta, _, _ = truth_fields(data)
-                        digest.on_truth(route.robot, stamp, x, y, theta)
+                        t_rid.append(route.robot)
+                        t_stamp.append(stamp)
+                        t_x.append(x)
+                        t_y.append(y)
+                        t_theta.append(theta)
                 elif kind == "link":
                     route.account.on_event_rows(link_event_rows(data))
                 else:
+                    if t_rid:
+                        truth_digest.on_truths(*truths)
+                        for column in truths:
+                            column.clear()
                     route.handler(route, log_t, pub_t, data)
             except WireError:
                 self.undecodable += 1
                 continue
             if msg is not None and route.kept is not None:
                 route.kept.append(msg)
+        if t_rid:
+            truth_digest.on_truths(*truths)
 
     # one handler per kind of the controller's channels (chosen once per channel)
     def _json(self, data: bytes) -> Any:

@@ -388,33 +388,75 @@ class TruthAligner:
         self._index = {rid: k for k, rid in enumerate(self.robot_ids)}
         self.min_step = float(min_step_s)
         self._buf = array("d")  # the reports not yet behind the grid, _WIDTH values each
-        self._put = self._buf.extend
         n = len(self.robot_ids)
-        self._last = [_NO_REPORT] * n  # each robot's newest stamp
+        self._last = np.full(n, _NO_REPORT)  # each robot's newest stamp
         self._missing = n  # robots without any report
-        self._unwrap = [0.0] * n  # heading offset (multiples of 2 pi) per robot
-        self._prev_theta: list[float | None] = [None] * n
+        self._seen = np.zeros(n, bool)  # robots with a report
+        self._unwrap = np.zeros(n)  # heading offset (multiples of 2 pi) per robot
+        self._prev_theta = np.zeros(n)  # each robot's latest heading (where seen)
         self.t0: float | None = None
         self.t_end: float | None = None
         self._emitted: float | None = None  # last grid time handed out
 
     def add(self, robot_id: int, stamp: float, x: float, y: float, theta: float) -> None:
-        k = self._index.get(robot_id)
-        if k is None:
+        """One report (:meth:`add_many` of one)."""
+        self.add_many((robot_id,), (stamp,), (x,), (y,), (theta,))
+
+    def add_many(self, robot_ids: Sequence[int], stamps: Sequence[float], xs: Sequence[float],
+                 ys: Sequence[float], thetas: Sequence[float]) -> None:
+        """Reports ``(robot_ids[i], stamps[i], xs[i], ys[i], thetas[i])``, in order, as arrays:
+        each robot's are taken in turn (a robot's second report of the batch after every
+        robot's first), robots at once. Reports of robots not in the formation are ignored, and a
+        report older than its robot's newest (a log's reordered copy) too: the grid is built from
+        time-ordered reports."""
+        index = self._index
+        k = np.fromiter((index.get(rid, -1) for rid in robot_ids), np.int64, len(robot_ids))
+        columns = np.array((stamps, xs, ys, thetas), float).reshape(4, -1)
+        known = k >= 0
+        if not known.all():
+            k, columns = k[known], columns[:, known]
+        if k.size == 0:
             return
-        last = self._last[k]
-        if stamp < last:
-            return  # out of order (a log's reordered copy): the grid is built from time-ordered reports
+        if k.size == 1 or np.unique(k).size == k.size:
+            self._add_distinct(k, columns)
+            return
+        # each report's rank among its robot's in the batch: the batch taken rank by rank
+        order = np.argsort(k, kind="stable")
+        sorted_k = k[order]
+        starts = np.flatnonzero(np.concatenate(([True], sorted_k[1:] != sorted_k[:-1])))
+        sizes = np.diff(np.concatenate((starts, [k.size])))
+        rank = np.empty(k.size, np.int64)
+        rank[order] = np.arange(k.size) - np.repeat(starts, sizes)
+        for r in range(int(sizes.max())):
+            pick = rank == r
+            self._add_distinct(k[pick], columns[:, pick])
+
+    def _add_distinct(self, k: np.ndarray, columns: np.ndarray) -> None:
+        """Reports of distinct robots (rows ``k``; stamps, x, y, theta)."""
+        stamp = columns[0]
+        fresh = ~(stamp < self._last[k])
+        if not fresh.all():
+            k, columns = k[fresh], columns[:, fresh]
+            stamp = columns[0]
+        if k.size == 0:
+            return
+        theta = columns[3]
         self._last[k] = stamp
-        prev = self._prev_theta[k]
-        if prev is None:
-            self._missing -= 1
-        else:  # unwrap the heading, as numpy.unwrap would over the whole series
-            jump = theta - prev
-            if jump > math.pi or jump < -math.pi:
-                self._unwrap[k] -= 2.0 * math.pi * round(jump / (2.0 * math.pi))
+        seen = self._seen[k]
+        self._missing -= int(k.size - np.count_nonzero(seen))
+        # unwrap the heading, as numpy.unwrap would over the whole series (Python's round and
+        # numpy's both round half to even)
+        jump = theta - self._prev_theta[k]
+        wrap = seen & ((jump > math.pi) | (jump < -math.pi))
+        if wrap.any():
+            self._unwrap[k[wrap]] -= 2.0 * math.pi * np.round(jump[wrap] / (2.0 * math.pi))
+        self._seen[k] = True
         self._prev_theta[k] = theta
-        self._put((k, stamp, x, y, theta + self._unwrap[k]))
+        rows = np.empty((k.size, self._WIDTH))
+        rows[:, 0] = k
+        rows[:, 1:4] = columns[:3].T
+        rows[:, 4] = theta + self._unwrap[k]
+        self._buf.frombytes(rows.tobytes())
 
     def start(self, t0: float) -> None:
         self.t0 = float(t0)
@@ -432,7 +474,7 @@ class TruthAligner:
         and t_end)."""
         if self.t0 is None or self._missing:
             return
-        frontier = min(self._last)
+        frontier = min(self._last.tolist())
         for limit in (until, self.t_end):
             if limit is not None:
                 frontier = min(frontier, limit)
@@ -448,12 +490,12 @@ class TruthAligner:
         ValueError
             Some robot has no ground truth at all.
         """
-        for rid, last in zip(self.robot_ids, self._last):
+        for rid, last in zip(self.robot_ids, self._last.tolist()):
             if last == _NO_REPORT:
                 raise ValueError(f"no ground truth recorded for robot {rid}")
         if self.t0 is None:
             return
-        end = self.t_end if self.t_end is not None else max(self._last)
+        end = self.t_end if self.t_end is not None else max(self._last.tolist())
         yield from self._emit(end, final=True)
 
     def _emit(self, until: float, final: bool) -> Iterator[tuple[np.ndarray, np.ndarray]]:
@@ -497,7 +539,7 @@ class TruthAligner:
         self._emitted = float(grid[-1])
         # keep each robot's last report at or before the grid's end, and every later one
         keep = np.arange(stamps.size) - starts[row] >= np.maximum(j[-1], 0)[row]
-        self._buf[:] = array("d", data[keep].tobytes())  # the same buffer: self._put extends it
+        self._buf = array("d", data[keep].tobytes())
         yield grid - t0, poses
 
     def _merge(self, grid: np.ndarray, keep_last: bool) -> np.ndarray:
@@ -529,9 +571,9 @@ def truth_trajectory(
     """Align per-robot ground-truth samples (t, x, y, theta) onto one time grid, in memory
     (the :class:`TruthAligner` of the whole run at once). Times are relative to t0."""
     aligner = TruthAligner(robot_ids, min_step_s)
-    for rid in robot_ids:
-        for stamp, x, y, th in sorted(samples.get(rid, ())):
-            aligner.add(rid, stamp, x, y, th)
+    rows = [(rid, *row) for rid in robot_ids for row in sorted(samples.get(rid, ()))]
+    if rows:
+        aligner.add_many(*zip(*rows))
     aligner.start(t0)
     if t_end is not None:
         aligner.end(t_end)

@@ -341,7 +341,8 @@ event_values = st.fixed_dictionaries(
      "event": st.sampled_from(["delayed", "delivered", "state_delayed", 3, None]),
      "seq": st.sampled_from([0, 5, -1, -2, 2**63, 1.0, True])},
     optional={"delay": st.sampled_from([0.02, 0, math.nan, None, "a", -1e308]),
-              "reason": st.sampled_from(["watchdog", 1])})
+              "reason": st.sampled_from(["watchdog", 1]), "ctl": st.sampled_from([CTL, None, 3]),
+              "other": st.sampled_from([1, "x"])})
 
 
 @settings(max_examples=600, deadline=None)
@@ -350,10 +351,18 @@ event_values = st.fixed_dictionaries(
 def test_link_rows_are_the_checked_batchs_events(events, robot, stamp):
     data = pack({"robot": robot, "stamp": stamp, "events": events})
     rows = _outcome(wire.link_event_rows, data)
-    checked = _outcome(lambda d: wire.event_rows(wire.decode_link_batch(d)["events"]), data)
+    checked = _outcome(lambda d: wire.event_rows(wire._checked_link_batch(d)["events"]), data)
     assert (rows is WireError) == (checked is WireError), events
     if rows is not WireError:
         assert len(rows) == len(checked) and all(_same(a, b) for a, b in zip(rows, checked))
+    # the maps: every field as the checked decoder keeps it (as get reads it: a nil ctl may be absent)
+    batch, reference = _outcome(wire.decode_link_batch, data), _outcome(wire._checked_link_batch, data)
+    assert (batch is WireError) == (reference is WireError)
+    if batch is not WireError:
+        assert (batch["robot"], batch["stamp"]) == (reference["robot"], reference["stamp"])
+        for got, want in zip(batch["events"], reference["events"], strict=True):
+            assert set(got) <= set(want) and all(want[k] is None for k in set(want) - set(got))
+            assert _same([got.get(k) for k in want], [want[k] for k in want]), (got, want)
 
 
 @settings(max_examples=300, deadline=None)
@@ -364,3 +373,15 @@ def test_stamp_of_is_msgpacks_stamp(obj):
     data = pack(obj)
     fast, checked = layout.stamp_of(data, -7.0), layout._checked_stamp_of(data, -7.0)
     assert fast == checked and type(fast) is type(checked)
+
+
+def test_a_link_batch_keeps_every_field_of_its_events():
+    events = [{"t": 1.0, "event": "rejected", "seq": -1, "reason": "bad payload"},
+              {"t": 1.5, "event": "foreign", "seq": 4, "ctl": CTL},
+              {"t": 2.0, "event": "released", "seq": 5, "ctl": None, "reason": "watchdog"},
+              {"t": 2.5, "event": "delayed", "seq": 6, "delay": 0.03}]
+    got = wire.decode_link_batch(wire.encode_link_batch(2, 3.0, events))
+    assert got["events"][:2] == events[:2] and got["events"][3] == events[3]
+    assert {**got["events"][2], "ctl": None} == events[2]  # a nil ctl may be left out: get reads it alike
+    newer = [*events, {"t": 3.0, "event": "delivered", "seq": 6, "copies": 2}]  # a field of a newer agent
+    assert wire.decode_link_batch(wire.encode_link_batch(2, 3.0, newer))["events"] == newer

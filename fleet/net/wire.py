@@ -264,11 +264,15 @@ class _TruthMap(msgspec.Struct):
     w: _SPEED
 
 
-class _LinkEventMap(msgspec.Struct):
+class _LinkEventMap(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
+    # the fields of fleet.log.layout.LINK_EVENT_SCHEMA: an event with another goes through the
+    # checked decoder, which keeps it; to_builtins leaves out what an event does not have
     t: _FLOAT
     event: str
     seq: _SEQ_OR_NONE
     delay: _FLOAT = None  # absent: None; present, it must be a finite number (nil is refused)
+    reason: str = None
+    ctl: str | None = None
 
 
 class _LinkBatchMap(msgspec.Struct):
@@ -282,6 +286,7 @@ _FAST_STATE = msgspec.msgpack.Decoder(_StateMap).decode
 _FAST_TRUTH = msgspec.msgpack.Decoder(_TruthMap).decode
 _FAST_LINK = msgspec.msgpack.Decoder(_LinkBatchMap).decode
 _FAST_REFUSED = (msgspec.DecodeError, TypeError)  # ValidationError is a DecodeError
+_to_builtins = msgspec.to_builtins
 
 
 def _map(payload: Any, what: str) -> dict:
@@ -493,8 +498,19 @@ def decode_link_batch(payload: bytes) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``{"robot": int, "stamp": float, "events": [dict, ...]}``.
+        ``{"robot": int, "stamp": float, "events": [dict, ...]}`` (an event's fields as sent; a
+        nil ``ctl`` may be left out, which ``get`` reads alike).
     """
+    try:
+        batch = _FAST_LINK(payload)
+    except _FAST_REFUSED:
+        return _checked_link_batch(payload)
+    return {"robot": batch.robot, "stamp": batch.stamp, "events": _to_builtins(batch.events)}
+
+
+def _checked_link_batch(payload: bytes) -> dict[str, Any]:
+    """:func:`decode_link_batch` field by field (see :func:`_checked_command`); keeps every
+    field of every event."""
     obj = _map(payload, "link")
     robot = _int(obj, "robot", "link", 0)
     stamp = _float(obj, "stamp", "link")
@@ -538,7 +554,7 @@ def link_event_rows(payload: bytes) -> list[LinkEventRow]:
     try:
         batch = _FAST_LINK(payload)
     except _FAST_REFUSED:
-        return event_rows(decode_link_batch(payload)["events"])
+        return event_rows(_checked_link_batch(payload)["events"])
     return [(ev.event, ev.t, ev.seq, ev.delay) for ev in batch.events]
 
 

@@ -124,38 +124,17 @@ class _Walker:
         self.messages = 0
         # looked up on the class: a sink's __getattr__ must not turn into a batch method
         batch = getattr(type(sink), "message_batch", None)
-        self.batch = None if batch is None else batch.__get__(sink)
+        self.batch = self._one_by_one if batch is None else batch.__get__(sink)
+
+    def _one_by_one(self, messages: list[tuple[int, int, int, int, bytes]]) -> None:
+        message = self.sink.message
+        for m in messages:
+            message(*m)
 
     def records(self, buf: bytes) -> None:
-        """Every record of a decompressed chunk (messages, schemas, channels)."""
-        if self.batch is not None:
-            self._batched_records(buf)
-            return
-        sink_message = self.sink.message
-        head, mhead = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
-        pos, end, n = 0, len(buf), 0
-        try:
-            while pos < end:
-                if pos + 9 > end:
-                    raise McapFormatError("record header runs past its chunk")
-                op, length = head(buf, pos)
-                body = pos + 9
-                nxt = body + length
-                if nxt > end:
-                    raise McapFormatError("record runs past its chunk")
-                if op == _MESSAGE:
-                    channel_id, sequence, log_time, publish_time = mhead(buf, body)
-                    sink_message(channel_id, sequence, log_time, publish_time, buf[body + 22:nxt])
-                    n += 1
-                else:
-                    self.record(op, buf, body, nxt)
-                pos = nxt
-        finally:  # those delivered before a damaged record count too
-            self.messages += n
-
-    def _batched_records(self, buf: bytes) -> None:
-        """:meth:`records` for a batch sink: the runs of messages between other records, each
-        delivered before the next record is walked (and before a damaged one raises)."""
+        """Every record of a decompressed chunk (messages, schemas, channels): the runs of
+        messages between other records, each delivered before the next record is walked (and
+        before a damaged one raises)."""
         batch_sink = self.batch
         head, mhead, both = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from, _MESSAGE_RECORD_HEAD.unpack_from
         pos, end = 0, len(buf)

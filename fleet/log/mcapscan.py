@@ -30,8 +30,8 @@ __all__ = ["MAGIC", "ScanSink", "ScanResult", "scan_mcap", "McapFormatError"]
 MAGIC = b"\x89MCAP0\r\n"
 
 # opcodes (MCAP spec, "Records")
-_HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _ATTACHMENT, _METADATA, _DATA_END = (
-    0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x09, 0x0C, 0x0F)
+_HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MESSAGE_INDEX, _ATTACHMENT, _METADATA, _DATA_END = (
+    0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x07, 0x09, 0x0C, 0x0F)
 
 _BLOCK = 1 << 20  # bytes read at a time
 #: The records :class:`_Walker` reads (indexes, statistics, summary offsets, data end are skipped).
@@ -282,6 +282,15 @@ def scan_mcap(path: str | os.PathLike[str], sink: ScanSink,
                     error = f"damaged record at byte {offset} ({type(exc).__name__}: {exc})"
                     break
             pos = end
+            # a chunk's message indexes (one per channel) skipped in a tight loop; anything else,
+            # or a record that is not all in the block, goes round the checks above
+            size = len(buf) - len(MAGIC)
+            while pos + 9 <= size:
+                op, length = head(buf, pos)
+                if op != _MESSAGE_INDEX or pos + 9 + length > size:
+                    break
+                pos += 9 + length
+            end = pos
             offset = base + end
             if progress is not None and offset >= next_progress:
                 progress(offset)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import multiprocessing
 import signal
+import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -36,7 +37,7 @@ class Worker:
 
     def send(self, data: bytes) -> None:
         """One message (non-empty). Raises OSError once the child is gone."""
-        self._conn.send_bytes(data)
+        _send_whole(self._conn, data)
 
     def failure(self, wait_s: float = 5.0) -> str:
         """Why the child stopped (after a failed :meth:`send`)."""
@@ -51,7 +52,7 @@ class Worker:
         """Tell the child the messages are over and wait for it: None when its target returned,
         else why it did not."""
         try:
-            self._conn.send_bytes(_END)
+            _send_whole(self._conn, _END)
             failure = self._conn.recv()
         except (OSError, EOFError):
             failure = self.failure()
@@ -59,6 +60,27 @@ class Worker:
             self._conn.close()
             self._proc.join()
         return failure
+
+
+def _send_whole(conn, data: bytes) -> None:
+    """``conn.send_bytes(data)`` with Ctrl-C held back until the message is written whole.
+
+    A message larger than the pipe is written in pieces while the child reads; a KeyboardInterrupt
+    between two pieces left half a message in the pipe, and the child, waiting for its rest, read
+    the parent's last batch and end marker as part of it: both processes then waited for each
+    other (``fleet-sim`` interrupted, about one time in seven). While the message is written, a
+    Ctrl-C is only noted; it is raised again, to whatever handler was there, once it is written."""
+    if threading.current_thread() is not threading.main_thread():  # signals go to the main thread only
+        conn.send_bytes(data)
+        return
+    noted: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: noted.append(signum))
+    try:
+        conn.send_bytes(data)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if noted:
+            signal.raise_signal(signal.SIGINT)
 
 
 def _messages(conn) -> Iterator[bytes]:

@@ -317,6 +317,15 @@ def test_a_view_process_that_cannot_write_fails_the_run_with_its_reason(tmp_path
             run_virtual(config, duration_s=20.0, sink=sink)
 
 
+def _ctrl_c_as_a_terminal_has_it() -> None:
+    """In the child, before Python starts: SIGINT's default action, so Python installs its
+    KeyboardInterrupt handler (a job started in the background by a non-interactive shell, as a
+    CI runner may start the suite, inherits SIGINT ignored, and so would fleet-sim)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.process
 def test_an_interrupted_fleet_sim_leaves_a_whole_view_file(tmp_path):
     """Ctrl-C reaches the whole process group; the view's child leaves it to fleet-sim, which
@@ -332,7 +341,8 @@ def test_an_interrupted_fleet_sim_leaves_a_whole_view_file(tmp_path):
     repo = Path(__file__).resolve().parents[1]
     proc = subprocess.Popen([sys.executable, "-m", "fleet.cli.sim", "--config", str(repo / "configs" / "grid100.yaml"),
                              "--mode", "sampled", "--no-figures", "--quiet", "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_ctrl_c_as_a_terminal_has_it)
     view = out / sim_cli.VIEW_FILE
     deadline = time.monotonic() + 60
     while (not view.exists() or view.stat().st_size < 200_000) and proc.poll() is None and time.monotonic() < deadline:

@@ -16,6 +16,15 @@ from fleet.worker import Worker
 BIG = 8 << 20  # far larger than a pipe's buffer: written in pieces while the child reads
 
 
+@pytest.fixture(autouse=True)
+def ctrl_c_raises():
+    """Ctrl-C as an interactive Python has it (a suite started in the background by a
+    non-interactive shell inherits SIGINT ignored)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def _record_sizes(messages, path: str) -> None:
     time.sleep(0.5)  # the parent's big message fills the pipe and waits meanwhile
     Path(path).write_text(json.dumps([len(m) for m in messages]))

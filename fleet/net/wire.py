@@ -242,19 +242,6 @@ class _CommandMap(msgspec.Struct):
     ctl: _CTL | None = None
 
 
-class _StateMap(msgspec.Struct):
-    seq: _SEQ
-    stamp: _FLOAT
-    x: _FLOAT
-    y: _FLOAT
-    theta: _FLOAT
-    v: _SPEED
-    w: _SPEED
-    cmd_seq: _SEQ_OR_NONE
-    stopped: bool
-    ctl: _CTL | None = None
-
-
 class _TruthMap(msgspec.Struct):
     stamp: _FLOAT
     x: _FLOAT
@@ -262,6 +249,13 @@ class _TruthMap(msgspec.Struct):
     theta: _FLOAT
     v: _SPEED
     w: _SPEED
+
+
+class _StateMap(_TruthMap):  # a truth's fields and these (a map's fields come in any order)
+    seq: _SEQ
+    cmd_seq: _SEQ_OR_NONE
+    stopped: bool
+    ctl: _CTL | None = None
 
 
 class _LinkEventMap(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):

@@ -178,9 +178,6 @@ class RunDigest:
         else:
             self.undecodable += 1
 
-    def on_truth(self, robot_id: int, stamp: float, x: float, y: float, theta: float) -> None:
-        self.on_truths((robot_id,), (stamp,), (x,), (y,), (theta,))
-
     def on_truths(self, robot_ids: Sequence[int], stamps: Sequence[float], xs: Sequence[float],
                   ys: Sequence[float], thetas: Sequence[float]) -> None:
         """Ground-truth reports, in order (:meth:`fleet.log.summary.TruthAligner.add_many`)."""

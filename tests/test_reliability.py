@@ -480,13 +480,23 @@ def test_controller_sigkill_agents_stop_within_watchdog(tmp_path, spawn_agent, c
         assert before and after
         moving = before[-1]
         assert abs(moving["v"]) > 0.0 or abs(moving["w"]) > 0.0, "robots should be moving at the kill"
-        braking = max(abs(moving["v"]) / fw.decel_v, abs(moving["w"]) / fw.decel_w)
-        bound = t_kill + fw.watchdog_s + braking + fw.report_period_s + 0.05
+        # braking starts from the speed the last command had ramped it to when the watchdog fired
+        # (at most the fastest it went between the kill and then)
+        until_trip = [s for s in samples if t_kill - 0.2 <= s["stamp"] <= t_kill + fw.watchdog_s + 0.05]
+        braking = max(max(abs(s["v"]) / fw.decel_v, abs(s["w"]) / fw.decel_w) for s in until_trip)
+        # the firmware's pose and velocities are those at a report's stamp, whenever the agent's
+        # timer got to it: the stop is judged on the stamps (a report the timer sent late on a
+        # loaded machine shows the rest late, not the robot moving longer); 0.05 s for the last
+        # command's way through the router
+        stopped_by = t_kill + fw.watchdog_s + braking + 0.05
         at_rest = [s["stamp"] for s in after if s["v"] == 0.0 and s["w"] == 0.0]
         assert at_rest, f"robot {rid} never stopped"
         t_rest = at_rest[0]
         assert all(s["v"] == 0.0 and s["w"] == 0.0 for s in after if s["stamp"] >= t_rest)
-        assert t_rest <= bound, (rid, t_rest - t_kill, bound - t_kill)
+        last_moving = max(s["stamp"] for s in samples if s["stamp"] < t_rest)
+        assert last_moving <= stopped_by, (rid, last_moving - t_kill, stopped_by - t_kill)
+        # and the reports went on while it braked: the rest was reported in the next report or so
+        assert t_rest - last_moving <= fw.report_period_s + 0.25, (rid, t_rest - last_moving)
         # nothing stopped it early: it kept executing the last command until the watchdog
         assert all(abs(s["v"]) > 0 or abs(s["w"]) > 0 for s in after if s["stamp"] < t_kill + fw.watchdog_s - 0.2)
         worst = max(worst, t_rest - t_kill)

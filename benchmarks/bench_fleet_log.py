@@ -60,8 +60,9 @@ def timed(fn) -> float:
     return time.perf_counter() - start
 
 
-def run_cli(args: list[str], root: Path = REPO) -> tuple[float, float]:
-    """Wall time [s] and peak resident memory [MB] of ``python -m fleet.cli.log ARGS`` from the
+def run_cli(args: list[str], root: Path = REPO) -> tuple[float, float, float]:
+    """Wall time [s], peak resident memory [MB] (the largest process: a split read's helper
+    included) and CPU time [s] (both processes) of ``python -m fleet.cli.log ARGS`` from the
     checkout at ``root``."""
     env = {**os.environ, "PYTHONPATH": str(root)}
     env.pop("PYTHONDONTWRITEBYTECODE", None)
@@ -72,7 +73,7 @@ def run_cli(args: list[str], root: Path = REPO) -> tuple[float, float]:
     wall = time.perf_counter() - start
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"bench: fleet-log {' '.join(args)} failed: {proc.stderr.read().decode()[-400:]}")
-    return wall, usage.ru_maxrss / 1024
+    return wall, usage.ru_maxrss / 1024, usage.ru_utime + usage.ru_stime
 
 
 def bench_logs(paths: list[str], repeats: int, baseline: str | None = None) -> int:
@@ -89,27 +90,30 @@ def bench_logs(paths: list[str], repeats: int, baseline: str | None = None) -> i
         def message(self, *a):
             Count.n += 1
 
-    roots = {"this checkout": REPO}
+    # (checkout, options before the command): this one as a user runs it (a log read on two
+    # processes where there are two cores), and on one
+    roots = {"this checkout": (REPO, []), "this checkout, --jobs 1": (REPO, ["--jobs", "1"])}
     if baseline:
-        roots["baseline " + Path(baseline).name] = Path(baseline).resolve()
-    print(f"| log | size | messages | command | code | median s | messages/s | peak memory |  ({repeats} runs)")
-    print("|---|---:|---:|---|---|---:|---:|---:|")
+        roots["baseline " + Path(baseline).name] = (Path(baseline).resolve(), [])
+    print(f"| log | size | messages | command | code | median s | messages/s | CPU s | peak memory |  ({repeats} runs)")
+    print("|---|---:|---:|---|---|---:|---:|---:|---:|")
     for path in paths:
         Count.n = 0
         scan_mcap(path, Count())
         n, size = Count.n, Path(path).stat().st_size / 1e6
         for command in ("summary", "info"):
-            runs: dict[str, list[tuple[float, float]]] = {name: [] for name in roots}
-            for root in roots.values():  # warm-up: byte-code caches written
-                run_cli([command, path], root)
+            runs: dict[str, list[tuple[float, float, float]]] = {name: [] for name in roots}
+            for root, options in roots.values():  # warm-up: byte-code caches written
+                run_cli([*options, command, path], root)
             for _ in range(repeats):
-                for name, root in roots.items():
-                    runs[name].append(run_cli([command, path], root))
+                for name, (root, options) in roots.items():
+                    runs[name].append(run_cli([*options, command, path], root))
             for name, done in runs.items():
-                wall = statistics.median(w for w, _ in done)
-                mem = max(m for _, m in done)
+                wall = statistics.median(w for w, _, _ in done)
+                mem = max(m for _, m, _ in done)
+                cpu = statistics.median(c for _, _, c in done)
                 print(f"| {Path(path).name} | {size:.0f} MB | {n:,} | {command} | {name} | {wall:.1f} "
-                      f"| {n / wall:,.0f} | {mem:.0f} MB |")
+                      f"| {n / wall:,.0f} | {cpu:.1f} | {mem:.0f} MB |")
     return 0
 
 

@@ -208,3 +208,16 @@ def test_a_damaged_record_inside_a_chunk_keeps_the_runs_before_it(tmp_path):
         outcomes.append((result.complete, result.error, result.messages, sink.messages))
     assert outcomes[0] == outcomes[1]
     assert "damaged" in outcomes[0][1] and outcomes[0][2] == before == len(outcomes[0][3]) > 15
+
+
+def test_a_scan_limited_to_a_size_reads_what_a_file_cut_there_holds(tmp_path):
+    """``limit`` (the two scans of a split read stop at the size the file had at the start):
+    the same records and outcome as a copy of the file cut at that size, at any size."""
+    data = _write(CompressionType.ZSTD, chunk_size=2048)
+    whole = _path(tmp_path, data)
+    cuts = [len(data), len(data) + 100, *range(0, len(data), 211)]
+    for cut, reference in zip(cuts, _cut_outcomes(data, tmp_path, Collect, cuts)):
+        sink = Collect()
+        result = scan_mcap(whole, sink, limit=cut)
+        assert (result.complete, result.error, result.bytes_read, result.messages, sink.messages,
+                sorted(sink.attachments), sink.metadata) == reference, cut

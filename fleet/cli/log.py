@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -52,6 +53,9 @@ from fleet.log.viewfile import export_foxglove_mcap
 PROG = "fleet-log"
 #: Files larger than this get a progress bar while read (on a terminal) [B].
 PROGRESS_MIN_BYTES = 4 * 1024 * 1024
+#: Logs at least this large are read on two processes by default (a second process costs about
+#: half a second to start: more than a small log's whole read) [B].
+SPLIT_MIN_BYTES = 16 * 1024 * 1024
 #: Exports of more messages than this get a progress bar (on a terminal).
 PROGRESS_MIN_MESSAGES = 20_000
 
@@ -59,6 +63,9 @@ PROGRESS_MIN_MESSAGES = 20_000
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog=PROG, description="Read a recorded fleet run (MCAP log).")
     parser.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
+    parser.add_argument("--jobs", "-j", type=int, choices=(1, 2), default=None,
+                        help="processes that read a log for info and summary (default: 2 where the machine "
+                             "has two cores or more: the link accounting beside the rest)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="{info,summary,plot,export}")
 
     p = sub.add_parser("info", help="channels, message counts and rates, link statistics")
@@ -133,13 +140,17 @@ class _Bar:
         self.progress.stop()
 
 
-def _read(path: str, quiet: bool, keep_messages: bool = True, summarise: bool = True) -> FleetLog:
+def _read(path: str, quiet: bool, keep_messages: bool = True, summarise: bool = True,
+          jobs: int | None = None) -> FleetLog:
     """Read the log in one pass; ``keep_messages=False`` (info, summary) in memory that does not
-    grow with the log; ``summarise=False`` (info) without reducing the ground truth."""
+    grow with the log, on ``jobs`` processes (None: two where there are two cores);
+    ``summarise=False`` (info) without reducing the ground truth."""
     p = check_mcap(path)
     size = p.stat().st_size
+    if jobs is None:
+        jobs = 2 if len(os.sched_getaffinity(0)) >= 2 and size >= SPLIT_MIN_BYTES else 1
     with _progress(size, f"reading {p.name}", quiet) as cb:
-        log = read_log(p, progress=cb, keep_messages=keep_messages, summarise=summarise)
+        log = read_log(p, progress=cb, keep_messages=keep_messages, summarise=summarise, workers=jobs)
     if log.truncated:
         print(f"{PROG}: warning: {p} is truncated ({log.error}); read {log.message_count} messages "
               f"up to the last complete chunk", file=sys.stderr)
@@ -165,7 +176,7 @@ def _fmt(x: Any, scale: float = 1.0, digits: int = 1) -> str:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    log = _read(args.log, args.quiet, keep_messages=False, summarise=False)
+    log = _read(args.log, args.quiet, keep_messages=False, summarise=False, jobs=args.jobs)
     info = info_dict(log, Path(args.log).stat().st_size)
     if args.json:
         print(json.dumps(info, indent=2))
@@ -234,7 +245,7 @@ def _summary(log: FleetLog) -> dict:
 
 
 def cmd_summary(args: argparse.Namespace) -> int:
-    log = _read(args.log, args.quiet, keep_messages=False)
+    log = _read(args.log, args.quiet, keep_messages=False, jobs=args.jobs)
     text = json.dumps(_summary(log), indent=2) + "\n"
     if args.out:
         _write_text(args.out, text)

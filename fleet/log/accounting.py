@@ -227,6 +227,15 @@ class LinkAccount:
         #: (:func:`settle`); None: every command sent counts
         self.settle_after: float | None = None
 
+    def adopt(self, other: LinkAccount) -> None:
+        """Take the state of ``other``, the same robot's account fed where this one was not (the
+        other part of a split log read, :func:`fleet.log.reader.read_log`)."""
+        if other.robot_id != self.robot_id:
+            raise ValueError(f"robot {other.robot_id}'s account is not robot {self.robot_id}'s")
+        if self.commands_logged or self.latest_t != -math.inf:
+            raise ValueError(f"robot {self.robot_id}'s account was fed: it cannot take another's")
+        self.__dict__.update(other.__dict__)
+
     # -- inputs
     def on_command(self, seq: int, stamp: float) -> None:
         self.commands_logged += 1

@@ -223,12 +223,27 @@ class _Walker:
         # message indexes, chunk indexes, statistics, summary offsets, data end: not needed
 
 
+def _capped_read(f, limit: int) -> Callable[[int], bytes]:
+    """``f.read`` that stops after the file's first ``limit`` bytes."""
+    left = max(int(limit), 0)
+
+    def read(n: int) -> bytes:
+        nonlocal left
+        data = f.read(min(n, left))
+        left -= len(data)
+        return data
+
+    return read
+
+
 def scan_mcap(path: str | os.PathLike[str], sink: ScanSink,
-              progress: Callable[[int], None] | None = None, progress_every: int = 1 << 22) -> ScanResult:
+              progress: Callable[[int], None] | None = None, progress_every: int = 1 << 22,
+              limit: int | None = None) -> ScanResult:
     """Walk the records of the MCAP file at ``path`` into ``sink``, as far as the file goes.
 
     ``progress`` is called with the bytes read so far, about every ``progress_every`` bytes and
-    at the end.
+    at the end. ``limit``: read no more than the file's first ``limit`` bytes, as if it ended
+    there (two scans of a file that is still being written then read the same records).
 
     Raises
     ------
@@ -240,17 +255,18 @@ def scan_mcap(path: str | os.PathLike[str], sink: ScanSink,
     complete = False
     next_progress = progress_every
     with open(path, "rb") as f:
+        read = f.read if limit is None else _capped_read(f, limit)
         # read in blocks, the records walked in memory: most top-level records are message indexes
         # (one per channel per chunk), skipped by their length without a read call each. (Not
         # mapped: a writer that cuts its failed chunk off would fault a mapped reader.)
-        buf = f.read(max(_BLOCK, 64))
+        buf = read(max(_BLOCK, 64))
         if buf[:len(MAGIC)] != MAGIC:
             return ScanResult(False, "not an MCAP file (bad magic)", min(len(buf), len(MAGIC)), 0)
         base, pos = 0, len(MAGIC)  # file offset of buf[0]; the next record's index in buf
         head = _RECORD_HEAD.unpack_from
         while True:
             if pos + 9 > len(buf):
-                buf, base, pos = buf[pos:] + f.read(_BLOCK), base + pos, 0
+                buf, base, pos = buf[pos:] + read(_BLOCK), base + pos, 0
             offset = base + pos
             if pos >= len(buf):
                 error = "no footer"
@@ -264,7 +280,7 @@ def scan_mcap(path: str | os.PathLike[str], sink: ScanSink,
                 break
             body, end = pos + 9, pos + 9 + length
             if end + len(MAGIC) > len(buf):  # the record (and a magic after a footer) not all in the block
-                buf = buf[pos:] + f.read(max(_BLOCK, end + len(MAGIC) - len(buf)))
+                buf = buf[pos:] + read(max(_BLOCK, end + len(MAGIC) - len(buf)))
                 base, body, end, pos = base + pos, 9, 9 + length, 0
                 if end > len(buf):
                     error = f"incomplete record at byte {offset} ({len(buf) - body} of {length} bytes)"

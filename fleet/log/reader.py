@@ -14,7 +14,11 @@ import gc
 import json
 import math
 import os
+import pickle
 import re
+import signal
+import subprocess
+import sys
 from array import array
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable
@@ -45,7 +49,7 @@ from fleet.log.layout import (
     parse_robot_topic,
     stamp_of,
 )
-from fleet.log.mcapscan import scan_mcap
+from fleet.log.mcapscan import ScanResult, scan_mcap
 from fleet.log.mcapwrite import McapWriter
 from fleet.log.recorder import LogContents, LoggedChannel, LoggedMessage
 from fleet.log.summary import Trajectory, json_ready, truth_trajectory
@@ -136,14 +140,36 @@ class _DiagnosticsFields(msgspec.Struct):
 _DIAGNOSTICS_FIELDS = msgspec.json.Decoder(_DiagnosticsFields).decode
 
 
+#: What each part of a split read (:func:`read_log` with ``workers=2``) does with a kind of
+#: message (a kind not listed: handled in full). ``"links"``, in a second process, keeps the link
+#: accounting -- commands and link batches -- and skips the rest; ``"rest"``, in the reader's
+#: process, everything else (the digest: ground truth, states, the controller's records). A
+#: summary's read (the ground truth reduced: the heavier half) gives the states' tally to the
+#: second process too: ``"links+tally"`` and ``"rest-tally"``. ``None``: one read does all.
+_PARTS: dict[str | None, dict[str, str]] = {
+    None: {},
+    "links": {"state": "skip", "truth": "skip", "diagnostics": "skip", "events": "skip",
+              "estop": "skip", "other": "skip"},
+    "links+tally": {"state": "state_tally", "truth": "skip", "diagnostics": "skip", "events": "skip",
+                    "estop": "skip", "other": "skip"},
+    "rest": {"cmd": "skip", "link": "skip"},
+    "rest-tally": {"cmd": "skip", "link": "skip", "state": "state_digest"},
+}
+#: The two parts of a split read: without and with the ground truth's reduction.
+_SPLITS = {False: ("links", "rest"), True: ("links+tally", "rest-tally")}
+#: The parts that read in a second process (no digest there).
+_SECOND = frozenset(pair[0] for pair in _SPLITS.values())
+
+
 class _Route:
     """How the messages of one channel are handled (worked out once per channel, not per message)."""
 
-    __slots__ = ("topic", "encoding", "kind", "fleet", "robot", "stats", "handler", "account", "tally",
+    __slots__ = ("topic", "encoding", "kind", "job", "fleet", "robot", "stats", "handler", "account", "tally",
                  "kept", "digest")
 
     def __init__(self, topic: str, encoding: str, kind: str, fleet: str | None, robot: int | None) -> None:
         self.topic, self.encoding, self.kind, self.fleet, self.robot = topic, encoding, kind, fleet, robot
+        self.job = kind  # what this read does with its messages (see FleetLog's part)
         self.stats = [0, math.inf, -math.inf]  # messages, first and last log time [s]
         self.handler = None  # FleetLog's method for this kind
         self.account: LinkAccount | None = None  # the robot's (robot topics)
@@ -186,7 +212,10 @@ class FleetLog:
     """
 
     def __init__(self, contents: LogContents | None = None, *, path: str | os.PathLike[str] | None = None,
-                 keep_messages: bool = True, summarise: bool = True) -> None:
+                 keep_messages: bool = True, summarise: bool = True, part: str | None = None) -> None:
+        if part not in _PARTS:
+            raise ValueError(f"part must be one of {sorted(p for p in _PARTS if p)} or None, got {part!r}")
+        self._part = part
         self.contents = contents if contents is not None else LogContents(path=Path(path or ""))
         self.path = self.contents.path
         self.keep_messages = bool(keep_messages)
@@ -204,6 +233,7 @@ class FleetLog:
         self.accounts: dict[int, LinkAccount] = {}
         self.tallies: dict[int, _RobotTally] = {}
         self.lateness = array("d")
+        self.scan_result: ScanResult | None = None  # how the file's scan ended (read_log)
         self._schemas: dict[int, tuple[str, str, bytes]] = {}
         self._routes: dict[int, _Route] = {}
         self._by_topic: dict[str, _Route] = {}
@@ -309,6 +339,7 @@ class FleetLog:
             route = _Route(topic, encoding, "estop", topic.split("/")[1], None)
         else:
             route = _Route(topic, encoding, "other", None, None)
+        route.job = _PARTS[self._part].get(route.kind, route.kind)
         route.handler = getattr(self, "_on_" + route.kind, None)  # the robots' kinds: _handle_many
         self._attach_digest(route)
         self._by_topic[topic] = route
@@ -322,6 +353,17 @@ class FleetLog:
             route.digest = digest if route.kind in ("diagnostics", "events") else None
         else:
             route.digest = digest if route.fleet == digest.fleet_id else None
+
+    def _adopt_links(self, part: _LinksPart) -> None:
+        """The second part of a split read into this first part (which fed its link accounts
+        nothing, nor its states' tallies if the other part had them): the same objects (the
+        digest holds the accounts) take the other part's state."""
+        for rid, account in part.accounts.items():
+            self._account(rid).adopt(account)
+        for rid, tally in part.tallies.items():
+            mine = self._tally(rid)
+            mine.states, mine.state_delays = tally.states, tally.state_delays
+        self.undecodable += part.undecodable
 
     def _account(self, rid: int) -> LinkAccount:
         account = self.accounts.get(rid)
@@ -339,7 +381,7 @@ class FleetLog:
         """Each message in order: ``(route, log time, publish time, payload, kept message)``, the
         route None for a channel never defined. The robots' kinds are handled here, inline (a
         100-robot log is 95 % of them), the controller's through their route's handler."""
-        no_digest = self._digest is None
+        no_digest = self._digest is None and self._part not in _SECOND  # that part has none by design
         nan = math.nan
         command_fields, truth_fields, link_event_rows = wire.command_fields, wire.truth_fields, wire.link_event_rows
         # ground truth for the digest, taken in at once (before a controller's record, which may
@@ -348,7 +390,8 @@ class FleetLog:
         truth_digest = self._digest if self._digest is not None and self._digest.ground_truth else None
         for route, log_t, pub_t, data, msg in items:
             if route is None:
-                self.undecodable += 1
+                if self._part not in _SECOND:  # the other part counts them
+                    self.undecodable += 1
                 continue
             stats = route.stats
             stats[0] += 1
@@ -356,7 +399,7 @@ class FleetLog:
                 stats[2] = log_t
             if log_t < stats[1]:
                 stats[1] = log_t
-            kind = route.kind
+            kind = route.job
             if no_digest and kind != "other":
                 self._digest_missed = True  # a run message before the configuration: digest() reads again
             try:
@@ -380,6 +423,15 @@ class FleetLog:
                         t_theta.append(theta)
                 elif kind == "link":
                     route.account.on_event_rows(link_event_rows(data))
+                elif kind == "state_digest":  # a split read's parts: "state" in two halves
+                    if route.digest is not None:
+                        route.digest.on_state(route.robot, stamp_of(data, nan))
+                elif kind == "state_tally":
+                    tally = route.tally
+                    tally.states += 1
+                    tally.state_delays.add(log_t - pub_t)
+                elif kind == "skip":
+                    pass
                 else:
                     if t_rid:
                         truth_digest.on_truths(*truths)
@@ -452,7 +504,7 @@ class FleetLog:
             self.config_error = f"{CONFIG_ATTACHMENT} attachment: {exc}"
         except (yaml.YAMLError, UnicodeDecodeError) as exc:
             self.config_error = f"{CONFIG_ATTACHMENT} attachment is not valid YAML: {str(exc).splitlines()[0]}"
-        if self.config is not None and self._digest is None and not self._digest_missed:
+        if self.config is not None and self._digest is None and not self._digest_missed and self._part not in _SECOND:
             config = self.config
             self._digest = RunDigest(config.fleet_id, config.control, self.law(), config.runtime.max_state_age_s,
                                      keep_series=self.keep_messages, links=self.accounts,
@@ -648,14 +700,15 @@ def summary_from_log(source: str | os.PathLike[str] | LogContents) -> dict:
     return log.summary()
 
 
-def _scan(path: Path, progress: Callable[[int], None] | None, keep_messages: bool, summarise: bool = True) -> FleetLog:
-    log = FleetLog(path=path, keep_messages=keep_messages, summarise=summarise)
+def _scan(path: Path, progress: Callable[[int], None] | None, keep_messages: bool, summarise: bool = True,
+          part: str | None = None, limit: int | None = None) -> FleetLog:
+    log = FleetLog(path=path, keep_messages=keep_messages, summarise=summarise, part=part)
     # A read allocates a few dicts per message and frees them at once: no reference cycles to
     # find, so the cyclic collector's passes over the growing heap are pure cost (10-20 %).
     collecting = gc.isenabled()
     gc.disable()
     try:
-        result = scan_mcap(path, log, progress)
+        result = scan_mcap(path, log, progress, limit=limit)
     except OSError as exc:
         raise LogFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
     finally:
@@ -663,12 +716,79 @@ def _scan(path: Path, progress: Callable[[int], None] | None, keep_messages: boo
             gc.enable()
     log.contents.truncated = not result.complete
     log.contents.error = result.error
+    log.scan_result = result
     log.robots = dict(sorted(log.robots.items()))
     return log
 
 
+@dataclass
+class _LinksPart:
+    """What the second part of a split read hands back: the robots' link accounts and (if it
+    kept them) states' tallies, the payloads it could not decode, and how its scan ended."""
+
+    accounts: dict[int, LinkAccount]
+    tallies: dict[int, _RobotTally]
+    undecodable: int
+    scan: ScanResult
+
+
+def _read_links(path: Path, limit: int, part: str) -> _LinksPart:
+    log = _scan(path, None, keep_messages=False, summarise=False, part=part, limit=limit)
+    tallies = log.tallies if _PARTS[part].get("state") == "state_tally" else {}
+    return _LinksPart(log.accounts, tallies, log.undecodable, log.scan_result)
+
+
+#: The second process of a split read: this module imported by name (run as ``-m`` its classes
+#: would pickle as ``__main__``'s, which the reader's process does not have).
+_LINKS_PART_MAIN = "import sys; from fleet.log.reader import links_part_main; sys.exit(links_part_main())"
+
+
+def links_part_main(argv: list[str] | None = None) -> int:
+    """The second process of a split read (arguments PATH LIMIT PART): reads its part
+    (``"links"`` or ``"links+tally"``) and writes it, pickled, to standard output."""
+    # the reader's process takes Ctrl-C (one line) and ends this one, which would print a trace
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    path, limit, which = argv if argv is not None else sys.argv[1:]
+    try:
+        part = _read_links(Path(path), int(limit), which)
+    except Exception:  # the reader's process reads the part itself, and says what is wrong
+        return 1
+    sys.stdout.buffer.write(pickle.dumps(part, protocol=pickle.HIGHEST_PROTOCOL))
+    sys.stdout.buffer.flush()
+    return 0
+
+
+def _split_read(path: Path, progress: Callable[[int], None] | None, summarise: bool) -> FleetLog:
+    """:func:`read_log` on two cores: the link accounting in a second process (a third of the
+    read of a 100-robot log), the rest here, both scans up to the size the file had at the start
+    (a log still being written reads the same records in both); the parts' results are
+    combined. If the second process fails or read otherwise, its part is read here."""
+    limit = path.stat().st_size
+    second, first = _SPLITS[bool(summarise)]
+    # a process of its own (not multiprocessing's, which imports the caller's main module again)
+    helper = subprocess.Popen([sys.executable, "-c", _LINKS_PART_MAIN, str(path), str(limit), second],
+                              stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                              process_group=0)  # a Ctrl-C at the terminal is this process's to handle
+    part: _LinksPart | None = None
+    try:
+        log = _scan(path, progress, keep_messages=False, summarise=summarise, part=first, limit=limit)
+        try:
+            part = pickle.loads(helper.stdout.read())
+        except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError):
+            part = None  # it failed (its error is on standard error)
+    finally:
+        helper.stdout.close()
+        if part is None:  # failed, or this read was interrupted: not waited for
+            helper.kill()
+        helper.wait()
+    if not isinstance(part, _LinksPart) or part.scan != log.scan_result:
+        part = _read_links(path, limit, second)
+    log._adopt_links(part)
+    return log
+
+
 def read_log(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None,
-             keep_messages: bool = True, summarise: bool = True) -> FleetLog:
+             keep_messages: bool = True, summarise: bool = True, workers: int = 1) -> FleetLog:
     """Read a fleet log as far as it goes, in one pass.
 
     ``keep_messages=False`` keeps only what ``info`` and ``summary`` need: memory independent
@@ -676,12 +796,21 @@ def read_log(path: str | os.PathLike[str], progress: Callable[[int], None] | Non
     reduction, which only the summary needs (``info``: a fifth of the read); asked for the
     summary later, such a log is read again.
 
+    ``workers=2`` (with ``keep_messages=False``) reads on two cores: the link accounting in a
+    second process. The result is the same as one process's.
+
     Raises
     ------
     LogFileError
         Missing, unreadable or not an MCAP file.
     """
-    return _scan(check_mcap(path), progress, keep_messages, summarise)
+    path = check_mcap(path)
+    if workers > 1 and not keep_messages:
+        try:
+            return _split_read(path, progress, summarise)
+        except OSError as exc:
+            raise LogFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return _scan(path, progress, keep_messages, summarise)
 
 
 # ---------------------------------------------------------------------- statistics

@@ -64,8 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog=PROG, description="Read a recorded fleet run (MCAP log).")
     parser.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
     parser.add_argument("--jobs", "-j", type=int, choices=(1, 2), default=None,
-                        help="processes that read a log for info and summary (default: 2 where the machine "
-                             "has two cores or more: the link accounting beside the rest)")
+                        help="processes that read a log for info and summary: 2 reads the link accounting "
+                             "beside the rest (default: 2 for a summary where the machine has two cores)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="{info,summary,plot,export}")
 
     p = sub.add_parser("info", help="channels, message counts and rates, link statistics")
@@ -143,12 +143,13 @@ class _Bar:
 def _read(path: str, quiet: bool, keep_messages: bool = True, summarise: bool = True,
           jobs: int | None = None) -> FleetLog:
     """Read the log in one pass; ``keep_messages=False`` (info, summary) in memory that does not
-    grow with the log, on ``jobs`` processes (None: two where there are two cores);
+    grow with the log, on ``jobs`` processes (None: two for a large log's summary where there
+    are two cores);
     ``summarise=False`` (info) without reducing the ground truth."""
     p = check_mcap(path)
     size = p.stat().st_size
-    if jobs is None:
-        jobs = 2 if len(os.sched_getaffinity(0)) >= 2 and size >= SPLIT_MIN_BYTES else 1
+    if jobs is None:  # info's rest is too light for a second process to pay (its start and its own scan)
+        jobs = 2 if summarise and not keep_messages and len(os.sched_getaffinity(0)) >= 2 and size >= SPLIT_MIN_BYTES else 1
     with _progress(size, f"reading {p.name}", quiet) as cb:
         log = read_log(p, progress=cb, keep_messages=keep_messages, summarise=summarise, workers=jobs)
     if log.truncated:

@@ -117,8 +117,8 @@ def test_a_second_process_that_read_otherwise_is_read_here(lossy_log, monkeypatc
 
     monkeypatch.setattr(reader, "_read_links", read_here)
     monkeypatch.setattr(reader, "_LINKS_PART_MAIN",  # the second process stops half way
-                        "import sys; from fleet.log.reader import links_part_main; "
-                        "sys.exit(links_part_main([sys.argv[1], str(int(sys.argv[2]) // 2), sys.argv[3]]))")
+                        "import sys; sys.path.insert(0, sys.argv[1]); from fleet.log.reader import links_part_main; "
+                        "sys.exit(links_part_main([sys.argv[2], str(int(sys.argv[3]) // 2), sys.argv[4]]))")
     assert _outcome(read_log(lossy_log, keep_messages=False, workers=2), True) == one
     assert calls == ["links+tally"]
 

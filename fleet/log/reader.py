@@ -739,8 +739,18 @@ def _read_links(path: Path, limit: int, part: str) -> _LinksPart:
 
 
 #: The second process of a split read: this module imported by name (run as ``-m`` its classes
-#: would pickle as ``__main__``'s, which the reader's process does not have).
-_LINKS_PART_MAIN = "import sys; from fleet.log.reader import links_part_main; sys.exit(links_part_main())"
+#: would pickle as ``__main__``'s, which the reader's process does not have), from where the
+#: reader's process has it (its first argument); a failure is the reader's to handle, silently.
+_LINKS_PART_MAIN = """import sys
+sys.path.insert(0, sys.argv.pop(1))
+try:
+    from fleet.log.reader import links_part_main
+except Exception:
+    sys.exit(1)
+sys.exit(links_part_main())"""
+
+
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])  # the folder that holds fleet/
 
 
 def links_part_main(argv: list[str] | None = None) -> int:
@@ -766,7 +776,7 @@ def _split_read(path: Path, progress: Callable[[int], None] | None, summarise: b
     limit = path.stat().st_size
     second, first = _SPLITS[bool(summarise)]
     # a process of its own (not multiprocessing's, which imports the caller's main module again)
-    helper = subprocess.Popen([sys.executable, "-c", _LINKS_PART_MAIN, str(path), str(limit), second],
+    helper = subprocess.Popen([sys.executable, "-c", _LINKS_PART_MAIN, _PACKAGE_ROOT, str(path), str(limit), second],
                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                               process_group=0)  # a Ctrl-C at the terminal is this process's to handle
     part: _LinksPart | None = None

@@ -211,6 +211,7 @@ class AgentCore:
         self.latch = ControlLatch(n)
         self._deadline = self.start_times + firmware.watchdog_s
         self._first_deadline: float | None = None  # min of _deadline, None when it must be found again
+        self._at_first = 0  # how many robots have that deadline
         self._pending: list[list[tuple[float, int, float, float]]] = [[] for _ in range(n)]
         # queues
         self._deliveries: list[tuple[float, int, int, wire.Command]] = []
@@ -307,7 +308,7 @@ class AgentCore:
         fresh = np.flatnonzero(~self._estopped)
         self._estopped[:] = True
         self._deadline[:] = _INF
-        self._first_deadline = _INF
+        self._first_deadline, self._at_first = _INF, self.n
         for k in fresh.tolist():
             self._note(k, {"t": t, "event": "estop", "seq": int(self._cmd_seq[k])})
         if fresh.size:
@@ -365,18 +366,29 @@ class AgentCore:
 
     def _next_deadline(self) -> float:
         if self._first_deadline is None:
-            self._first_deadline = float(self._deadline.min())
+            deadline = self._deadline
+            first = deadline.min()
+            self._first_deadline, self._at_first = float(first), int(np.count_nonzero(deadline == first))
         return self._first_deadline
 
     def _set_deadline(self, k: int, value: float) -> None:
+        # the earliest deadline and how many robots share it, kept as deadlines move: a group's
+        # robots all commanded at one tick share one, and each delivery moves one robot's on, so
+        # the minimum is searched again once the last of them moved (not at every delivery: at 250
+        # robots those searches were a twentieth of the agent's time)
         old = self._deadline[k]
         self._deadline[k] = value
         first = self._first_deadline
         if first is not None:
             if value < first:
-                self._first_deadline = value
+                self._first_deadline, self._at_first = value, 1
+            elif value == first:
+                if old != first:
+                    self._at_first += 1
             elif old == first:
-                self._first_deadline = None  # the earliest moved: find it again when asked
+                self._at_first -= 1
+                if self._at_first <= 0:
+                    self._first_deadline = None  # the earliest moved: find it again when asked
 
     # ------------------------------------------------------------------ views
 

@@ -408,3 +408,24 @@ def test_an_estopped_robot_latches_to_nobody():
     out = agent.advance(T0 + 0.3)
     assert [e["event"] for e in events(out) if e["event"] in ("estopped", "foreign")] == ["estopped", "estopped"]
     assert not agent.core.latch.latched.any()
+
+
+def test_the_earliest_watchdog_deadline_is_kept_as_deadlines_move():
+    """The group's earliest deadline (what next_event_time waits for), counted rather than
+    searched at every delivery: after any sequence of moves, to earlier, equal, later or no
+    deadline, from shared and distinct values, it is the minimum of the robots' deadlines."""
+    rng = np.random.default_rng(7)
+    n = 12
+    down, up = NetworkParams.from_config(None).link_groups(list(range(1, n + 1)))
+    group = AgentCore("lab", list(range(1, n + 1)), np.zeros((n, 3)), AMIGO, down, up, T0)
+    values = [T0 + 2.0, T0 + 2.0, T0 + 2.1, T0 + 1.9, T0 + 3.0, math.inf]
+    searched = 0
+    for step in range(3000):
+        k = int(rng.integers(n))
+        value = values[int(rng.integers(len(values)))] if rng.random() < 0.7 else T0 + float(rng.random()) * 3
+        group._set_deadline(k, value)
+        if rng.random() < 0.5:  # asked now and then, as the event loop does
+            searched += group._first_deadline is None
+            assert group._next_deadline() == group._deadline.min(), step
+    assert group._next_deadline() == group._deadline.min()
+    assert 0 < searched < 600  # searched again only when the last robot at the minimum moved on

@@ -385,3 +385,41 @@ def test_a_link_batch_keeps_every_field_of_its_events():
     assert {**got["events"][2], "ctl": None} == events[2]  # a nil ctl may be left out: get reads it alike
     newer = [*events, {"t": 3.0, "event": "delivered", "seq": 6, "copies": 2}]  # a field of a newer agent
     assert wire.decode_link_batch(wire.encode_link_batch(2, 3.0, newer))["events"] == newer
+
+
+def _packed_or_refused(pack, obj):
+    try:
+        return pack(obj)
+    except (TypeError, OverflowError, ValueError) as exc:
+        return type(exc)
+
+
+@settings(max_examples=500, deadline=None)
+@given(msgpack_values | st.dictionaries(st.text(max_size=6), msgpack_values, max_size=10)
+       | st.integers(-(2**70), 2**70) | st.floats().map(np.float64) | st.lists(st.floats().map(np.float64), max_size=3))
+def test_the_message_encoder_writes_msgpack_pythons_bytes(obj):
+    """wire's encoder (msgspec, msgpack-python for what it refuses) gives msgpack-python's bytes
+    for any value a message may hold, or refuses what msgpack-python refuses (numpy floats,
+    which msgspec refuses, still pack as msgpack-python packs them)."""
+    assert _packed_or_refused(wire._pack, obj) == _packed_or_refused(msgpack.packb, obj)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**63 - 1), st.floats(allow_nan=True, allow_infinity=True), st.floats(-2.0, 2.0),
+       st.integers(-1, 2**63 - 1), st.booleans(), st.none() | st.text(max_size=40))
+def test_encoded_messages_are_the_protocols_bytes(seq, stamp, v, cmd_seq, stopped, ctl):
+    state = State(seq, stamp, 1.5, -2.0, 0.25, v, -v, cmd_seq, stopped, ctl)
+    fields = {"seq": seq, "stamp": float(stamp), "x": 1.5, "y": -2.0, "theta": 0.25, "v": float(v), "w": float(-v),
+              "cmd_seq": cmd_seq, "stopped": stopped, "ctl": ctl}
+    assert wire.encode_state(state) == msgpack.packb(fields)
+    truth = Truth(stamp, 1.5, -2.0, 0.25, v, -v)
+    assert wire.encode_truth(truth) == msgpack.packb({"stamp": float(stamp), "x": 1.5, "y": -2.0, "theta": 0.25,
+                                                      "v": float(v), "w": float(-v)})
+    events = [{"t": float(stamp), "event": "delayed", "seq": cmd_seq, "delay": np.float64(v)},
+              {"t": 1.0, "event": "released", "seq": -1, "ctl": ctl, "reason": "gone"}]
+    assert wire.encode_link_batch(7, stamp, events) == msgpack.packb({"robot": 7, "stamp": float(stamp), "events": events})
+    command = Command(seq, stamp, v, -v, ctl)
+    expected = {"seq": seq, "stamp": float(stamp), "v": float(v), "w": float(-v)}
+    if ctl is not None:
+        expected["ctl"] = ctl
+    assert wire.encode_command(command) == msgpack.packb(expected)

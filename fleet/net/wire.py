@@ -215,6 +215,19 @@ class Truth(NamedTuple):
 
 _packb = msgpack.packb
 _unpackb = msgpack.unpackb
+_MSGSPEC_PACK = msgspec.msgpack.Encoder().encode
+
+
+def _pack(obj: Any) -> bytes:
+    """msgpack bytes of a message map: msgspec's encoder (a state in 0.3 us against 1.4 for
+    msgpack-python, which builds a packer per call), whose bytes are msgpack-python's for every
+    value a message holds (ints, floats, strings, bools, nil, lists and maps: tested); what it
+    refuses (a numpy scalar, an int past 64 bits) goes to msgpack-python, which packs or
+    refuses it as before."""
+    try:
+        return _MSGSPEC_PACK(obj)
+    except (TypeError, OverflowError):
+        return _packb(obj)
 _isfinite = math.isfinite
 _LARGEST = sys.float_info.max
 
@@ -354,7 +367,7 @@ def encode_command(cmd: Command) -> bytes:
     obj = {"seq": int(cmd.seq), "stamp": float(cmd.stamp), "v": float(cmd.v), "w": float(cmd.w)}
     if cmd.ctl is not None:
         obj["ctl"] = cmd.ctl
-    return _packb(obj)
+    return _pack(obj)
 
 
 _CMD_KEYS = (b"\xa5stamp", b"\xa1v\xcb", b"\xa1w\xcb", b"\xa3ctl")
@@ -419,7 +432,7 @@ def _checked_command(payload: bytes) -> Command:
 def encode_state(state: State) -> bytes:
     """msgpack map ``{seq, stamp, x, y, theta, v, w, cmd_seq, stopped, ctl}`` (``ctl`` nil when
     the agent obeys no known controller)."""
-    return _packb({
+    return _pack({
         "seq": int(state.seq), "stamp": float(state.stamp), "x": float(state.x),
         "y": float(state.y), "theta": float(state.theta), "v": float(state.v),
         "w": float(state.w), "cmd_seq": int(state.cmd_seq), "stopped": bool(state.stopped),
@@ -455,7 +468,7 @@ def _checked_state(payload: bytes) -> State:
 
 def encode_truth(truth: Truth) -> bytes:
     """msgpack map ``{stamp, x, y, theta, v, w}``."""
-    return _packb({"stamp": float(truth.stamp), "x": float(truth.x), "y": float(truth.y),
+    return _pack({"stamp": float(truth.stamp), "x": float(truth.x), "y": float(truth.y),
                    "theta": float(truth.theta), "v": float(truth.v), "w": float(truth.w)})
 
 
@@ -483,7 +496,7 @@ def decode_truth(payload: bytes) -> Truth:
 
 def encode_link_batch(robot_id: int, stamp: float, events: list[dict[str, Any]]) -> bytes:
     """msgpack map ``{robot, stamp, events}``; each event a map (see :data:`fleet.log.layout.LINK_EVENT_SCHEMA`)."""
-    return _packb({"robot": int(robot_id), "stamp": float(stamp), "events": events})
+    return _pack({"robot": int(robot_id), "stamp": float(stamp), "events": events})
 
 
 def decode_link_batch(payload: bytes) -> dict[str, Any]:

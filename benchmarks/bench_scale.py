@@ -446,16 +446,18 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             workdir = Path(args.keep) if args.keep else Path(tmp)
             workdir.mkdir(parents=True, exist_ok=True)
-            rt_rows = []
+            rt_rows, rt_runs = [], []
             for n in filter(None, args.robots.split(",")):
                 per_agent = agents_for(int(n), args.robots_per_agent)
                 runs = [run_realtime(int(n), args.duration, per_agent, workdir) for _ in range(args.repeats)]
                 rt_rows.append(median_rows(runs))
+                rt_runs.extend(runs)
                 print(f"  {n} robots: done", file=sys.stderr, flush=True)
             if rt_rows:
                 print_realtime(rt_rows, args.duration, args.repeats, args.robots_per_agent or 25)
-                print_runs(rt_rows, args.duration)
+                print_runs(rt_runs, args.duration)  # each run: a criterion holds run by run, not in the median
                 results["realtime"] = rt_rows
+                results["realtime_runs"] = rt_runs
             runs = []
             for n in filter(None, args.compensated.split(",")):
                 for busy in (int(b) for b in args.busy.split(",")):

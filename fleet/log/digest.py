@@ -155,8 +155,13 @@ class RunDigest:
                     t_y.append(tr.y)
                     t_theta.append(tr.theta)
                 elif leaf == link:
-                    batch = message if message is not None else wire.decode_link_batch(item.payload)
-                    on_link(rid, batch["events"])
+                    if message is not None:  # in process: the agent's map
+                        on_link(rid, message["events"])
+                    else:
+                        account = self.links.get(rid)
+                        rows = wire.link_event_rows(item.payload)
+                        if account is not None:
+                            account.on_event_rows(rows)
             except WireError:
                 self.undecodable += 1
         if t_rid:

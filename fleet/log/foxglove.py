@@ -482,9 +482,10 @@ class FleetView:
             elif leaf == wire.TRUTH:
                 tr = message if message is not None else wire.decode_truth(payload)
                 robot.truth = (tr.x, tr.y, tr.theta)
-            else:
-                batch = message if message is not None else wire.decode_link_batch(payload)
-                robot.account.on_events(batch["events"])
+            elif message is not None:
+                robot.account.on_events(message["events"])
+            else:  # a payload: its events as rows, without a map each
+                robot.account.on_event_rows(wire.link_event_rows(payload))
         except WireError:
             self.undecodable += 1
 

@@ -524,11 +524,14 @@ class ControlLoop:
             self._handle_data(data)
 
     def _handle_data(self, items: list[Received]) -> None:
-        decoders = _DECODERS
+        decoders, link = _DECODERS, wire.LINK
         for item in items:
-            if item.message is None:
+            if item.message is None and item.tag != link:
                 # decoded once, here: the controller, the digest and the log's publish time all use
-                # it (an invalid payload stays undecoded: each consumer counts or rejects it)
+                # it (an invalid payload stays undecoded: each consumer counts or rejects it). A link
+                # batch stays a payload: its consumers read its events as rows
+                # (wire.link_event_rows), without the map per event that decoding builds (at 1,000
+                # robots the maps and their rows were a tenth of the controller's work)
                 try:
                     item.message = decoders[item.tag](item.payload)
                 except FleetError:

@@ -396,3 +396,25 @@ def test_sample_queue_loses_no_wake_up_between_threads():
     for k in range(5):
         small.put(Received("state", "k", float(k), b"x"))
     assert small.dropped == 2 and [i.t for i in small.drain()] == [0.0, 1.0, 2.0]
+
+
+def test_a_real_time_loop_runs_with_a_short_switch_interval():
+    """Inside, the interpreter hands the GIL over within LOOP_SWITCH_S (never longer than it was);
+    the previous interval comes back on exit, an exception's too."""
+    import sys
+
+    from fleet.net.samples import LOOP_SWITCH_S, loop_switch_interval
+
+    before = sys.getswitchinterval()
+    try:
+        sys.setswitchinterval(0.005)
+        with loop_switch_interval():
+            assert sys.getswitchinterval() == pytest.approx(LOOP_SWITCH_S, abs=2e-6)
+        assert sys.getswitchinterval() == pytest.approx(0.005, abs=2e-6)
+        sys.setswitchinterval(0.0002)  # already shorter: kept
+        with pytest.raises(RuntimeError), loop_switch_interval():
+            assert sys.getswitchinterval() == pytest.approx(0.0002, abs=2e-6)
+            raise RuntimeError
+        assert sys.getswitchinterval() == pytest.approx(0.0002, abs=2e-6)
+    finally:
+        sys.setswitchinterval(before)

@@ -12,13 +12,14 @@ import collections
 import contextlib
 import gc
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 __all__ = ["Clock", "WallClock", "Received", "received_many_of", "SampleQueue", "LocalQueue", "StopFlag", "STOP_SIGNALS",
-           "stop_on_signals", "streaming_gc"]
+           "stop_on_signals", "streaming_gc", "loop_switch_interval", "LOOP_SWITCH_S"]
 
 #: The signals that stop a run (or a sweep) cleanly.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -284,6 +285,26 @@ def stop_on_signals(stop: StopFlag, signals=(signal.SIGINT, signal.SIGTERM)):
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+#: The interpreter's switch interval while a real-time loop runs, at most [s] (CPython's is 5 ms).
+LOOP_SWITCH_S = 0.001
+
+
+@contextlib.contextmanager
+def loop_switch_interval(interval_s: float = LOOP_SWITCH_S):
+    """The interpreter's switch interval at most ``interval_s`` while a real-time loop runs, the
+    previous one restored on exit. The loop shares the GIL with its process's other Python
+    threads (the log writer's, Zenoh's callbacks): one that asks for it waits for the switch
+    interval, and so does the loop when it wants the GIL back. At CPython's 5 ms a tick's compute
+    took up to 5 ms longer whenever the log writer's thread ran beside it (the compensated 100-robot
+    run's p99)."""
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(min(previous, interval_s))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(previous)
 
 
 #: Young-generation threshold while a loop streams messages (CPython's default is 700).

@@ -60,7 +60,15 @@ from fleet.log.mcapwrite import LogWriteError
 from fleet.log.recorder import McapRecorder
 from fleet.log.runlog import LOG_FAULT, McapRunLog, Tee, describe_log_error
 from fleet.net import wire
-from fleet.net.samples import STOP_SIGNALS, Clock, Received, StopFlag, WallClock, streaming_gc
+from fleet.net.samples import (
+    STOP_SIGNALS,
+    Clock,
+    Received,
+    StopFlag,
+    WallClock,
+    loop_switch_interval,
+    streaming_gc,
+)
 from fleet.net.transport import ChannelQueue, declare_realtime_publisher, zenoh_error_text
 from fleet.run.agents import AGENT_GRACE_S, AgentProcesses
 from fleet.run.claim import ControlClaim
@@ -442,7 +450,7 @@ class RealtimeRun:
                                                        zenoh_config=opts.agent_zenoh_config,
                                                        zenoh_mode=opts.agent_zenoh_mode)
                 try:
-                    with streaming_gc():
+                    with streaming_gc(), loop_switch_interval():
                         return self._drive()
                 finally:
                     self._shutdown()

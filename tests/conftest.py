@@ -72,6 +72,19 @@ def lab_raw() -> dict[str, Any]:
     return copy.deepcopy(_FALLBACK_LAB)
 
 
+def synthetic_lab_log(path: Path, network: dict, duration_s: float, chunk_size: int) -> Path:
+    """A log synthesised in the controller's layout (:func:`fleet.run.virtual.synthesize_log`) of
+    the lab configuration over ``network``."""
+    from fleet.config import parse_config
+    from fleet.run.virtual import synthesize_log
+
+    raw = lab_raw()
+    raw["network"] = network
+    text = yaml.safe_dump(raw, sort_keys=False)
+    return synthesize_log(path, parse_config(yaml.safe_load(text), text), duration_s=duration_s,
+                          chunk_size=chunk_size)
+
+
 #: ``runtime.claim_window_s`` of the configurations tests write: a controller's claim of the fleet
 #: waits this long before it spawns agents (the default, 0.5 s, is for a LAN; tokens cross loopback
 #: in milliseconds). tests/test_exclusive.py, which tests the claim, keeps the default.

@@ -11,11 +11,10 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from conftest import REPO, _env, lab_raw, unique_fleet_id, write_config
+from conftest import REPO, _env, lab_raw, synthetic_lab_log, unique_fleet_id, write_config
 from mcap.reader import make_reader
 
 from fleet.cli import log as cli
-from fleet.config import parse_config
 from fleet.log import layout
 from fleet.log.accounting import LINK_SETTLE_S
 from fleet.log.reader import (
@@ -28,7 +27,6 @@ from fleet.log.reader import (
 )
 from fleet.log.recorder import McapRecorder
 from fleet.net import wire
-from fleet.run.virtual import synthesize_log
 
 PNG = b"\x89PNG\r\n\x1a\n"
 NETWORK = {"downlink": {"delay_ms": 10, "jitter_ms": 5, "loss": 0.03},
@@ -264,13 +262,7 @@ def test_json_records_orjson_refuses_are_still_read(tmp_path):
 
 @pytest.fixture(scope="module")
 def synthetic_log(tmp_path_factory) -> Path:
-    raw = lab_raw()
-    raw["network"] = NETWORK
-    import yaml
-
-    text = yaml.safe_dump(raw, sort_keys=False)
-    config = parse_config(yaml.safe_load(text), text)
-    return synthesize_log(tmp_path_factory.mktemp("syn") / "syn.mcap", config, duration_s=6.0, chunk_size=16 * 1024)
+    return synthetic_lab_log(tmp_path_factory.mktemp("syn") / "syn.mcap", NETWORK, duration_s=6.0, chunk_size=16 * 1024)
 
 
 def _independent_summary(path: Path) -> dict:

@@ -8,16 +8,13 @@ from pathlib import Path
 
 import msgpack
 import pytest
-import yaml
-from conftest import lab_raw
+from conftest import synthetic_lab_log
 
 from fleet.cli import log as cli
-from fleet.config import parse_config
 from fleet.log import reader
 from fleet.log.accounting import LinkAccount
 from fleet.log.reader import info_dict, read_log
 from fleet.log.recorder import McapRecorder, read_messages
-from fleet.run.virtual import synthesize_log
 
 NETWORK = {"downlink": {"delay_ms": 30, "jitter_ms": 20, "loss": 0.05},
            "uplink": {"delay_ms": 30, "jitter_ms": 20, "loss": 0.04}, "seed": 5}
@@ -25,12 +22,8 @@ NETWORK = {"downlink": {"delay_ms": 30, "jitter_ms": 20, "loss": 0.05},
 
 @pytest.fixture(scope="module")
 def lossy_log(tmp_path_factory) -> Path:
-    raw = lab_raw()
-    raw["network"] = NETWORK
-    text = yaml.safe_dump(raw, sort_keys=False)
-    config = parse_config(yaml.safe_load(text), text)
-    return synthesize_log(tmp_path_factory.mktemp("split") / "lossy.mcap", config, duration_s=8.0,
-                          chunk_size=8 * 1024)
+    return synthetic_lab_log(tmp_path_factory.mktemp("split") / "lossy.mcap", NETWORK, duration_s=8.0,
+                             chunk_size=8 * 1024)
 
 
 @pytest.fixture(scope="module")

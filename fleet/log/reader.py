@@ -785,7 +785,7 @@ def _split_read(path: Path, progress: Callable[[int], None] | None, summarise: b
         try:
             part = pickle.loads(helper.stdout.read())
         except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError):
-            part = None  # it failed (its error is on standard error)
+            part = None  # it failed: its part is read here, which raises what is wrong
     finally:
         helper.stdout.close()
         if part is None:  # failed, or this read was interrupted: not waited for

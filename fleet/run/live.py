@@ -31,8 +31,8 @@ at most :data:`STOP_TIMEOUT_S` for it and leaves the rest to a daemon thread.
 
 from __future__ import annotations
 
+import contextlib
 import re
-import sys
 import threading
 import time
 from collections import deque
@@ -45,7 +45,7 @@ import foxglove
 from fleet.errors import ConfigError, RuntimeFault
 from fleet.log.foxglove import LOG_TOPIC, VIEW_CHANNELS, FleetView, ViewMessage, as_logged, encode
 from fleet.log.viewfile import event_record
-from fleet.net.samples import Received
+from fleet.net.samples import Received, loop_switch_interval
 
 __all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "MAX_QUEUE", "QUIET_S", "LiveOptions", "parse_live", "LiveView",
            "open_live"]
@@ -147,7 +147,7 @@ class LiveView:
         self._thread: threading.Thread | None = None
         self._channels: dict[str, Any] = {}
         self._context = None
-        self._switch: float | None = None  # the switch interval before start()
+        self._switch: contextlib.ExitStack | None = None  # the short switch interval, while it runs
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -163,8 +163,8 @@ class LiveView:
             raise RuntimeFault(f"--live {o.address}: cannot start the Foxglove server: {text}") from None
         self.port = self._server.port
         self._channels = {topic: foxglove.Channel(topic, schema=schema, context=ctx) for topic, schema in VIEW_CHANNELS}
-        self._switch = sys.getswitchinterval()
-        sys.setswitchinterval(min(self._switch, SWITCH_S))
+        self._switch = contextlib.ExitStack()
+        self._switch.enter_context(loop_switch_interval(SWITCH_S))
         self._thread = threading.Thread(target=self._publish_loop, name="foxglove-live", daemon=True)
         self._thread.start()
         return self
@@ -197,8 +197,8 @@ class LiveView:
                 pass
         self._channels = {}
         self._context = None
-        if self._switch is not None:
-            sys.setswitchinterval(self._switch)
+        if self._switch is not None:  # the interval before start() back
+            self._switch.close()
             self._switch = None
 
     # ------------------------------------------------------------------ the sink (the loop's thread)

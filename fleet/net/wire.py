@@ -215,6 +215,8 @@ class Truth(NamedTuple):
 
 _packb = msgpack.packb
 _unpackb = msgpack.unpackb
+_isfinite = math.isfinite
+_LARGEST = sys.float_info.max
 _MSGSPEC_PACK = msgspec.msgpack.Encoder().encode
 
 
@@ -228,8 +230,6 @@ def _pack(obj: Any) -> bytes:
         return _MSGSPEC_PACK(obj)
     except (TypeError, OverflowError):
         return _packb(obj)
-_isfinite = math.isfinite
-_LARGEST = sys.float_info.max
 
 # ------------------------------------------------------------------ the typed fast path
 #

@@ -144,7 +144,11 @@ class LoopSettings:
 
 
 #: The decoders of the samples a loop hands to its sinks (decoded once, in :meth:`ControlLoop.handle`).
-_DECODERS = {wire.STATE: wire.decode_state, wire.TRUTH: wire.decode_truth, wire.LINK: wire.decode_link_batch}
+#: The samples the loop decodes once for every consumer; a link batch stays a payload (its
+#: consumers read its events as rows, :func:`fleet.net.wire.link_event_rows`).
+_DECODERS = {wire.STATE: wire.decode_state, wire.TRUTH: wire.decode_truth}
+#: The agents' data samples, handled in runs (:meth:`ControlLoop.handle_all`).
+_DATA_TAGS = frozenset((wire.STATE, wire.TRUTH, wire.LINK))
 
 
 @dataclass(frozen=True)
@@ -513,7 +517,7 @@ class ControlLoop:
         controller), the others one by one between them."""
         data: list[Received] = []
         for item in items:
-            if item.tag in _DECODERS:
+            if item.tag in _DATA_TAGS:
                 data.append(item)
             else:
                 if data:
@@ -524,16 +528,16 @@ class ControlLoop:
             self._handle_data(data)
 
     def _handle_data(self, items: list[Received]) -> None:
-        decoders, link = _DECODERS, wire.LINK
+        decoders = _DECODERS
         for item in items:
-            if item.message is None and item.tag != link:
+            decode = decoders.get(item.tag) if item.message is None else None
+            if decode is not None:
                 # decoded once, here: the controller, the digest and the log's publish time all use
-                # it (an invalid payload stays undecoded: each consumer counts or rejects it). A link
-                # batch stays a payload: its consumers read its events as rows
-                # (wire.link_event_rows), without the map per event that decoding builds (at 1,000
-                # robots the maps and their rows were a tenth of the controller's work)
+                # it (an invalid payload stays undecoded: each consumer counts or rejects it). Not a
+                # link batch: decoding builds a map per event, which its consumers would turn into
+                # rows again (at 1,000 robots the maps and rows were a tenth of the controller's work)
                 try:
-                    item.message = decoders[item.tag](item.payload)
+                    item.message = decode(item.payload)
                 except FleetError:
                     pass
         self._received_many(items)
@@ -553,7 +557,7 @@ class ControlLoop:
 
     def handle(self, item: Received) -> None:
         tag = item.tag
-        if tag in _DECODERS:
+        if tag in _DATA_TAGS:
             self._handle_data([item])
         elif tag == TAG_ALIVE:
             rid = robot_of(item.key)

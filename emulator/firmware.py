@@ -411,6 +411,7 @@ def _settle(vw: np.ndarray, target: np.ndarray, t0: np.ndarray, acc, dec):
 
 _GL_U = np.array([u for u, _ in _GL])
 _GL_W = np.array([wt for _, wt in _GL])
+_GL_U_COL, _GL_W_COL = _GL_U[:, None], _GL_W[:, None]  # nodes down the first axis (_gl_kernel)
 
 
 def _gl_segment(th, v0, av, w0, aw, dt):
@@ -426,33 +427,36 @@ def _gl_kernel(th, v0, av, w0, aw, dt):
 
     Panel k is computed only for the elements that have more than k panels: an element past
     its own panels would add exact zeros, so each sum is the same, and a search whose one
-    segment turns a long way costs that segment's panels, not that many over every row."""
+    segment turns a long way costs that segment's panels, not that many over every row. The
+    nodes run along the first axis, so each node's terms are one contiguous row and the sums
+    are one vector addition per node, in node order (as one robot sums them, left to right)."""
     shape = th.shape
     th, v0, av, w0, aw, dt = (np.ravel(a) for a in (th, v0, av, w0, aw, dt))
     span = np.abs(w0) * dt + 0.5 * np.abs(aw) * dt * dt
     panels = (span / PANEL_DTHETA).astype(np.int64) + 1
     h = dt / panels
-    # the running sums of x and y stacked: (2, n, 1 + nodes), the first column the sum so far
-    terms = np.zeros((2, th.size, 1 + _GL_U.size))
+    sum_x, sum_y = np.zeros(th.size), np.zeros(th.size)
     rows = None  # the elements with a panel k (None: all of them)
-    hc, v0c, avc, w0c, awc, thc = h[:, None], v0[:, None], av[:, None], w0[:, None], aw[:, None], th[:, None]
+    hc, v0c, avc, w0c, awc, thc = h, v0, av, w0, aw, th
     for k in range(int(panels.max()) if panels.size else 0):
         if k:
             more = panels > k
             if rows is None or np.count_nonzero(more) < rows.size:
                 rows = np.flatnonzero(more)
-                hc, v0c, avc, w0c, awc, thc = (a[rows, None] for a in (h, v0, av, w0, aw, th))
-        s = k * hc + _GL_U * hc
-        vv = _GL_W * (v0c + avc * s)
+                hc, v0c, avc, w0c, awc, thc = (a[rows] for a in (h, v0, av, w0, aw, th))
+        s = k * hc + _GL_U_COL * hc  # (nodes, elements)
+        vv = _GL_W_COL * (v0c + avc * s)
         tt = thc + (w0c + 0.5 * awc * s) * s
-        part = terms if rows is None else terms[:, rows]
-        part[0, :, 1:] = vv * np.cos(tt)
-        part[1, :, 1:] = vv * np.sin(tt)
-        # in node order, as one robot sums them: accumulate adds left to right, one term at a time
-        part[..., 0] = np.add.accumulate(part, axis=-1)[..., -1]
-        if rows is not None:
-            terms[:, rows] = part
-    return (terms[0, :, 0] * h).reshape(shape), (terms[1, :, 0] * h).reshape(shape)
+        cx, cy = vv * np.cos(tt), vv * np.sin(tt)
+        px, py = (sum_x, sum_y) if rows is None else (sum_x[rows], sum_y[rows])
+        for j in range(_GL_U.size):
+            px = px + cx[j]
+            py = py + cy[j]
+        if rows is None:
+            sum_x, sum_y = px, py
+        else:
+            sum_x[rows], sum_y[rows] = px, py
+    return (sum_x * h).reshape(shape), (sum_y * h).reshape(shape)
 
 
 def _segment(th, v0, av, w0, aw, dt):

@@ -102,6 +102,9 @@ LINK_BATCH_PERIOD_S = wire.LINK_BATCH_PERIOD_S
 ROUTINE_EVENTS = frozenset({"delayed", "dropped", "delivered", "executed", "state_delayed", "state_dropped"})
 _REASON_MAX = 120
 _INF = math.inf
+#: The firmware's verdicts on a command copy, by code (:meth:`AgentCore._deliver_all`).
+_VERDICTS = ("executed", "stale", "duplicate", "estopped", "foreign")
+_EXECUTED, _STALE, _DUPLICATE, _ESTOPPED, _FOREIGN = range(len(_VERDICTS))
 
 
 class ControlLatch:
@@ -265,34 +268,42 @@ class AgentCore:
         t = max(float(t), self._now)
         if t > self._now:
             self._process(t)
-        counts = self._counts
+        counts, index = self._counts, self.index
         rows, cmds = [], []
-        for robot_id, payload, command in arrived:
-            k = self.index[robot_id]
-            counts["received"][k] += 1
-            try:
-                cmds.append(command if command is not None else wire.decode_command(payload))
-            except WireError as exc:
-                counts["rejected"][k] += 1
-                self._note(k, {"t": max(t, float(self.start_times[k])), "event": "rejected", "seq": -1,
-                               "reason": str(exc)[:_REASON_MAX]})
-                continue
+        received = [index[robot_id] for robot_id, _, _ in arrived]
+        np.add.at(counts["received"], received, 1)
+        decode = wire.decode_command
+        for k, (_, payload, command) in zip(received, arrived):
+            if command is None:
+                try:
+                    command = decode(payload)
+                except WireError as exc:
+                    counts["rejected"][k] += 1
+                    self._note(k, {"t": max(t, float(self.start_times[k])), "event": "rejected", "seq": -1,
+                                   "reason": str(exc)[:_REASON_MAX]})
+                    continue
             rows.append(k)
+            cmds.append(command)
         if not rows:
             return
         idx = np.array(rows)
         sent = np.maximum(t, self.start_times[idx])  # a robot that has not started yet: at its start
         first, second = self.downlink.transmit_all(idx, sent)
+        all_events, deliveries, push, order = self._events, self._deliveries, heapq.heappush, self._order
+        lost = []
         for k, cmd, ts, a, b in zip(rows, cmds, sent.tolist(), first.tolist(), second.tolist()):
-            events = self._events[k]
+            events = all_events[k]
             if a == _INF:
-                counts["dropped"][k] += 1
+                lost.append(k)
                 events.append({"t": ts, "event": "dropped", "seq": cmd.seq})
                 continue
             for arrival in (a, b) if b != _INF else (a,):
                 events.append({"t": ts, "event": "delayed", "seq": cmd.seq, "delay": arrival - ts})
-                heapq.heappush(self._deliveries, (arrival, self._order, k, cmd))
-                self._order += 1
+                push(deliveries, (arrival, order, k, cmd))
+                order += 1
+        self._order = order
+        if lost:
+            np.add.at(counts["dropped"], lost, 1)
 
     def on_estop(self, t: float) -> None:
         """E-stop at time ``t`` [s]: process events due up to ``t``, then stop and latch every
@@ -429,7 +440,14 @@ class AgentCore:
                 if td > t:
                     break
                 _, _, k, cmd = heapq.heappop(deliveries)
-                self._deliver(k, td, cmd)
+                if deliveries and deliveries[0][0] == td:  # a tick's commands land together
+                    batch = [(k, cmd)]
+                    while deliveries and deliveries[0][0] == td:
+                        _, _, k, cmd = heapq.heappop(deliveries)
+                        batch.append((k, cmd))
+                    self._deliver_all(td, batch)
+                else:
+                    self._deliver(k, td, cmd)
             elif tw <= tr and tw <= tp:
                 if tw > t:
                     break
@@ -467,6 +485,77 @@ class AgentCore:
             self._cmd_seq[k] = cmd.seq
             self._set_deadline(k, td + self.params.watchdog_s)
             self._pending[k].append((td, cmd.seq, cmd.v, cmd.w))
+
+    def _deliver_all(self, td: float, batch: list[tuple[int, wire.Command]]) -> None:
+        """Command copies reaching their robots' firmware at one instant, in FIFO order: what
+        :meth:`_deliver` does for each in turn, decided for all of them at once. Copies for one
+        robot twice, of more than one controller, or for a robot whose watchdog expires at this
+        instant go through :meth:`_deliver` one by one (their verdicts depend on each other)."""
+        rows_list = [k for k, _ in batch]
+        cmds = [cmd for _, cmd in batch]
+        ctl = cmds[0].ctl
+        rows = np.array(rows_list, np.int64)
+        if (len(set(rows_list)) < len(rows_list) or any(cmd.ctl != ctl for cmd in cmds)
+                or np.count_nonzero(self._deadline[rows] <= td)):
+            for k, cmd in batch:
+                self._deliver(k, td, cmd)
+            return
+        counts, latch = self._counts, self.latch
+        counts["delivered"][rows] += 1
+        seq = np.array([cmd.seq for cmd in cmds], np.int64)
+        estopped = self._estopped[rows]
+        # judge(), for every row: an e-stopped robot latches to nobody; a latched one obeys its
+        # controller only; a free one latches to this one unless its token went away
+        latched = latch.latched[rows]
+        same = np.array([c == ctl for c in latch.ctl[rows].tolist()], bool)
+        refused = ctl is not None and ctl in latch.gone
+        foreign = ~estopped & (~same if refused else latched & ~same)
+        new = ~estopped & ~latched & (not refused)
+        if np.count_nonzero(new):
+            latch.latched[rows[new]] = True
+            latch.ctl[rows[new]] = ctl
+        current = self._cmd_seq[rows]
+        current[new] = -1
+        # emulator.firmware.command_outcome, vectorised
+        code = np.where(estopped, _ESTOPPED, np.where(seq < current, _STALE, np.where(seq == current, _DUPLICATE,
+                                                                                     _EXECUTED)))
+        code[foreign] = _FOREIGN
+        executed = code == _EXECUTED
+        self._cmd_seq[rows] = np.where(executed, seq, current)
+        for c, name in enumerate(_VERDICTS):
+            hit = code == c
+            if np.count_nonzero(hit):
+                counts[name][rows[hit]] += 1
+        if np.count_nonzero(executed):
+            self._set_deadlines(rows[executed], td + self.params.watchdog_s)
+        events, notable, pending = self._events, self._notable, self._pending
+        for k, cmd, c in zip(rows_list, cmds, code.tolist()):
+            seq_k = cmd.seq
+            ev = events[k]
+            ev.append({"t": td, "event": "delivered", "seq": seq_k})
+            if c == _EXECUTED:
+                ev.append({"t": td, "event": "executed", "seq": seq_k})
+                pending[k].append((td, seq_k, cmd.v, cmd.w))
+            else:
+                ev.append({"t": td, "event": _VERDICTS[c], "seq": seq_k, "ctl": cmd.ctl} if c == _FOREIGN
+                          else {"t": td, "event": _VERDICTS[c], "seq": seq_k})
+                notable[k] = True
+
+    def _set_deadlines(self, rows: np.ndarray, value: float) -> None:
+        """:meth:`_set_deadline` of every row of ``rows`` (distinct) to one ``value``, in one step."""
+        old = self._deadline[rows]
+        self._deadline[rows] = value
+        first = self._first_deadline
+        if first is None:
+            return
+        if value < first:
+            self._first_deadline, self._at_first = value, int(rows.size)
+        elif value == first:
+            self._at_first += int(np.count_nonzero(old != first))
+        else:
+            self._at_first -= int(np.count_nonzero(old == first))
+            if self._at_first <= 0:
+                self._first_deadline = None
 
     def _note(self, k: int, event: dict[str, Any]) -> None:
         """Add an event outside ROUTINE_EVENTS to robot k's batch: the batch is due at its next report."""
@@ -534,28 +623,36 @@ class AgentCore:
         # paused or ended its run: the log must get the fate of its last commands now)
         link_due = ((self._link_due[rows] <= tr) | (received == self._received_at_report[rows])).tolist()
         self._received_at_report[rows] = received
-        notable = self._notable
         first, second = first.tolist(), second.tolist()
-        for i, k in enumerate(rows.tolist()):
-            seq = seqs[i]
-            state = wire.State(seq, tr, ox[i], oy[i], oth[i], v[i], w[i], cmd_seq[i], stopped[i], ctls[i])
-            events = self._events[k]
-            arrivals = [a for a in (first[i], second[i]) if a != _INF]
-            if not arrivals:
-                counts["reports_dropped"][k] += 1
+        notable, all_events, robot_ids = self._notable, self._events, self.robot_ids
+        publications, push, order, out = self._publications, heapq.heappush, self._order, self._outbox.append
+        state_of, truth_of, truth_kind, link_kind = wire.State, wire.Truth, wire.TRUTH, wire.LINK
+        dropped, batched = [], []  # rows whose report the uplink lost; rows whose batch went out
+        for k, seq, a, b, sx, sy, sth, tx, ty, tth, sv, sw, cs, stop, ctl, due in zip(
+                rows.tolist(), seqs, first, second, ox, oy, oth, x, y, th, v, w, cmd_seq, stopped, ctls, link_due):
+            state = state_of(seq, tr, sx, sy, sth, sv, sw, cs, stop, ctl)
+            events = all_events[k]
+            if a == _INF and b == _INF:
+                dropped.append(k)
                 events.append({"t": tr, "event": "state_dropped", "seq": seq})
-            for arrival in arrivals:
-                events.append({"t": tr, "event": "state_delayed", "seq": seq, "delay": arrival - tr})
-                heapq.heappush(self._publications, (arrival, self._order, k, state))
-                self._order += 1
-            rid = self.robot_ids[k]
-            truth = wire.Truth(tr, x[i], y[i], th[i], v[i], w[i])
-            self._outbox.append((rid, wire.TRUTH, None, truth))
-            if link_due[i] or notable[k]:
-                self._outbox.append((rid, wire.LINK, None, {"robot": rid, "stamp": tr, "events": events}))
-                self._events[k] = []
+            else:
+                for arrival in (a, b):
+                    if arrival != _INF:
+                        events.append({"t": tr, "event": "state_delayed", "seq": seq, "delay": arrival - tr})
+                        push(publications, (arrival, order, k, state))
+                        order += 1
+            rid = robot_ids[k]
+            out((rid, truth_kind, None, truth_of(tr, tx, ty, tth, sv, sw)))
+            if due or notable[k]:
+                out((rid, link_kind, None, {"robot": rid, "stamp": tr, "events": events}))
+                all_events[k] = []
                 notable[k] = False
-                self._link_due[k] = tr + LINK_BATCH_PERIOD_S
+                batched.append(k)
+        self._order = order
+        if dropped:
+            counts["reports_dropped"][dropped] += 1
+        if batched:
+            self._link_due[batched] = tr + LINK_BATCH_PERIOD_S
         if on_grid:
             self._report_k[rows] += 1
             self._next_report[rows] = self.start_times[rows] + self._report_k[rows] * self.params.report_period_s

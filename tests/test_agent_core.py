@@ -413,7 +413,8 @@ def test_an_estopped_robot_latches_to_nobody():
 def test_the_earliest_watchdog_deadline_is_kept_as_deadlines_move():
     """The group's earliest deadline (what next_event_time waits for), counted rather than
     searched at every delivery: after any sequence of moves, to earlier, equal, later or no
-    deadline, from shared and distinct values, it is the minimum of the robots' deadlines."""
+    deadline, from shared and distinct values, one robot or several at once, it is the minimum of
+    the robots' deadlines."""
     rng = np.random.default_rng(7)
     n = 12
     down, up = NetworkParams.from_config(None).link_groups(list(range(1, n + 1)))
@@ -423,7 +424,10 @@ def test_the_earliest_watchdog_deadline_is_kept_as_deadlines_move():
     for step in range(3000):
         k = int(rng.integers(n))
         value = values[int(rng.integers(len(values)))] if rng.random() < 0.7 else T0 + float(rng.random()) * 3
-        group._set_deadline(k, value)
+        if rng.random() < 0.3:  # a tick's robots moved to one deadline together (_deliver_all)
+            group._set_deadlines(rng.choice(n, int(rng.integers(1, n + 1)), replace=False), value)
+        else:
+            group._set_deadline(k, value)
         if rng.random() < 0.5:  # asked now and then, as the event loop does
             searched += group._first_deadline is None
             assert group._next_deadline() == group._deadline.min(), step

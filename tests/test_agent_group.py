@@ -11,6 +11,7 @@ import math
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from emulator import firmware as fw
 from emulator.firmware import FirmwareArrays, FirmwareParams
@@ -64,6 +65,80 @@ def test_a_robot_of_a_group_publishes_what_it_publishes_alone():
     batches = [wire.decode_link_batch(p)["events"] for rid in IDS for k, p in group[rid] if k == "link"]
     names = {e["event"] for batch in batches for e in batch}  # the scenario exercised every path
     assert {"dropped", "duplicate", "stale", "estop", "estopped", "state_dropped"} <= names
+
+
+def together(ids, network):
+    down, up = NetworkParams.from_config(network).link_groups(ids)
+    return AgentCore("g", ids, [[0.3 * r, -0.2 * r, 0.1 * r] for r in ids], AMIGO, down, up, [0.0] * len(ids))
+
+
+def landing(network, ts):
+    """When a command sent at ``ts`` reaches the firmware on a downlink without jitter."""
+    probe = NetworkParams.from_config(network).link_groups([1])[0]
+    return float(probe.transmit_all(np.array([0]), ts)[0][0])
+
+
+def sent_to_land_at(network, target):
+    """A send time whose command lands at exactly ``target`` on a downlink without jitter."""
+    ts = target - (landing(network, target) - target)
+    for _ in range(16):
+        if landing(network, ts) == target:
+            return ts
+        ts = float(np.nextafter(ts, math.inf if landing(network, ts) < target else -math.inf))
+    raise AssertionError("no send time lands there")
+
+
+def drive_instants(core, network):
+    """Every robot's commands landing at one instant (a tick's), through each of the firmware's
+    verdicts: controller "a" at 10 Hz; "b" beside it for the even ids (two controllers in one
+    instant); "a"'s token gone and back; a repeated and an older seq; a silence long enough for
+    the watchdog, then a new controller "c" (numbering from 1) whose first commands land at the
+    very instant the watchdog expires; an e-stop, then more commands."""
+    out = {rid: [] for rid in core.robot_ids}
+    seq, ctl, t = 0, "a", 0.0
+    for k in range(60):
+        if 20 <= k < 45:
+            continue  # silence: every watchdog trips
+        t = 0.1 * k + 0.021
+        if k == 45:
+            seq, ctl = 0, "c"
+            t = sent_to_land_at(network, landing(network, 0.1 * 19 + 0.021) + AMIGO.watchdog_s)
+        if k not in (15, 16):
+            seq += 1
+        s = seq - 3 if k == 16 else seq
+        arrived = [(r, wire.encode_command(wire.Command(s, t, 0.1 * r, 0.2 * math.cos(k + r), ctl)), None)
+                   for r in core.robot_ids]
+        if k in (5, 6):
+            arrived += [(r, wire.encode_command(wire.Command(seq, t, 0.3, -0.3, "b")), None)
+                        for r in core.robot_ids if r % 2 == 0]
+        if k == 10:
+            core.on_controller_gone(t - 0.01, "a")
+        if k == 12:
+            core.on_controller_alive(t - 0.01, "a")
+        if k == 50:
+            core.on_estop(t - 0.01)
+        core.on_commands(t, arrived)
+        for rid, kind, payload, _ in core.advance(t + 0.05):
+            out[rid].append((kind, payload))
+    for rid, kind, payload, _ in core.advance(t + 3.0):
+        out[rid].append((kind, payload))
+    return out
+
+
+@pytest.mark.parametrize("network", [None, {"downlink": {"duplicate": 0.3}, "seed": 3}, {"downlink": {"delay_ms": 30}}],
+                         ids=["perfect", "duplicates", "delayed"])
+def test_commands_landing_together_get_the_verdicts_they_get_one_by_one(network):
+    """A tick's commands reach a group's firmware at one instant and are judged together
+    (AgentCore._deliver_all); a robot alone gets each of them by itself, one by one. Zero-delay
+    duplicates put one robot twice into an instant; with a delay, commands land exactly when the
+    watchdog expires."""
+    group = drive_instants(together(IDS, network), network)
+    names = set()
+    for rid in IDS:
+        alone = drive_instants(together([rid], network), network)[rid]
+        assert alone == group[rid], rid
+        names |= {e["event"] for k, p in group[rid] if k == "link" for e in wire.decode_link_batch(p)["events"]}
+    assert {"executed", "foreign", "duplicate", "stale", "watchdog", "released", "estopped"} <= names
 
 
 def test_firmware_rows_are_independent_of_their_neighbours():

@@ -48,6 +48,30 @@ def test_summary_reduced_in_random_blocks_equals_the_whole(lab, lab_run):
         assert reducer.result(lab.name, "sampled", 1.0) == whole, max_piece
 
 
+def test_a_large_fleet_reduces_more_often_to_the_same_summary(lab, monkeypatch):
+    """The digest reduces a fleet's ground truth every REDUCE_EVERY_TICKS ticks, more often as
+    the fleet grows (about REDUCE_ROWS reports a reduction: a real-time tick is not held up by a
+    second of a large fleet's truth at once); the summary is the same at any cadence."""
+    from fleet.log import digest
+
+    assert [digest.reduce_every(n) for n in (1, 3, 100, 101, 250, 999, 1000, 5000)] == [10, 10, 10, 9, 4, 1, 1, 1]
+    reduce = digest.RunDigest._reduce
+    reductions = []
+    monkeypatch.setattr(digest.RunDigest, "_reduce", lambda self, final=False: (reductions.append(final),
+                                                                               reduce(self, final))[1])
+    summaries, counts = [], []
+    for rows in (digest.REDUCE_ROWS, 3, 9):  # at 3 robots: every 10 ticks, then every tick, every 3
+        monkeypatch.setattr(digest, "REDUCE_ROWS", rows)
+        reductions.clear()
+        summary = run_virtual(lab, duration_s=6.0, keep_trajectory=False).summary()
+        for key in ("compute_s", "control_compute_s", "cpu_s", "over_budget"):
+            summary.pop(key, None)
+        summaries.append(summary)
+        counts.append(reductions.count(False))
+    assert counts == [6, 60, 20]  # 60 ticks
+    assert summaries[1] == summaries[0] and summaries[2] == summaries[0]
+
+
 def test_settling_time_across_a_block_boundary(lab, lab_run):
     """The last sample outside the tolerance ends a block: the settling time is the next block's first."""
     traj = lab_run.trajectory

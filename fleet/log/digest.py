@@ -40,8 +40,18 @@ __all__ = ["RunDigest", "EVENT_COUNTS"]
 EVENT_COUNTS = ("agent_lost", "agent_rejoined", "not_following", "barrier_breach", "angle_breach", "breach_response",
                 "fault")
 #: Ticks between two reductions of the ground truth (a second at 10 Hz: the per-robot work of
-#: aligning is paid once a second, not every tick).
+#: aligning is paid once a second, not every tick) ...
 REDUCE_EVERY_TICKS = 10
+#: ... or fewer, so that a reduction takes in at most about this many robot reports: at 1,000
+#: robots a second's reduction was one lump of 50-85 ms inside every tenth tick of a real-time run,
+#: while no sample was drained -- states 100-180 ms old by then, their robots stale at the next
+#: tick. The summary does not depend on where the reductions fall.
+REDUCE_ROWS = 1000
+
+
+def reduce_every(robots: int) -> int:
+    """Ticks between two reductions of the ground truth of a fleet of ``robots``."""
+    return max(1, min(REDUCE_EVERY_TICKS, REDUCE_ROWS // max(int(robots), 1)))
 
 
 class RunDigest:
@@ -266,7 +276,7 @@ class RunDigest:
                 start = self._start or {}
                 self.health = LoopHealth(self.robot_ids, self.max_state_age_s, 1.0 / float(start.get("rate_hz") or 10.0))
             self.health.update(state_ages, foreign)
-        if self.ticks % REDUCE_EVERY_TICKS == 0:
+        if self.ticks % reduce_every(robots) == 0:
             self._reduce()
 
     def _reduce(self, final: bool = False) -> None:

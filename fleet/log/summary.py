@@ -519,11 +519,13 @@ class TruthAligner:
         counts = np.bincount(row, minlength=n)
         starts = np.cumsum(counts) - counts
         # j[i, k]: robot k's last report at or before grid[i] (-1: none), as np.interp finds it
-        j = np.empty((grid.size, n), np.int64)
-        bounds = np.concatenate((starts, [stamps.size])).tolist()
-        for k in range(n):
-            j[:, k] = np.searchsorted(stamps[bounds[k]:bounds[k + 1]], grid, side="right")
-        j -= 1
+        # -- every robot's search in one: the times replaced by their ranks among the reports' and
+        # the grid's, each report keyed (robot, rank) as one integer, in the order data already has
+        values, rank = np.unique(np.concatenate((stamps, grid)), return_inverse=True)
+        width = values.size + 1
+        keys = row * width + rank[:stamps.size]
+        queries = np.arange(n)[None, :] * width + rank[stamps.size:, None]
+        j = np.searchsorted(keys, queries.ravel(), side="right").reshape(grid.size, n) - starts - 1
         last = counts - 1
         at = np.minimum(np.maximum(j, 0), last)
         i0 = starts + at

@@ -376,9 +376,10 @@ class TruthAligner:
     period of every robot), whatever the run's length.
 
     The reports wait in one flat buffer (robot row, stamp, x, y, unwrapped theta), and a block
-    interpolates every robot at once: no per-robot arrays or calls but one ``searchsorted`` each
-    (a per-robot ``np.interp`` of each coordinate cost 40 ms a second at 1,000 robots). The
-    interpolation is ``np.interp``'s, to the bit.
+    interpolates every robot at once: no per-robot arrays or calls, one ``searchsorted`` for all
+    robots (a per-robot ``np.interp`` of each coordinate cost 40 ms a second at 1,000 robots, and a
+    ``searchsorted`` per robot still most of a block's time). The interpolation is ``np.interp``'s,
+    to the bit.
     """
 
     _WIDTH = 5  # values per buffered report

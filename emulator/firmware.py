@@ -398,15 +398,18 @@ def _ramp_all(v: np.ndarray, target: np.ndarray, acc, dec):
 
 def _settle(vw: np.ndarray, target: np.ndarray, t0: np.ndarray, acc, dec):
     """The ramps at ``t0`` after the changes that take no time (infinite acceleration, or a
-    step too small to move the clock): ``(vw, a, duration, end)``; rows stacked (v, w)."""
+    step too small to move the clock): ``(vw, a, end, ramp_end)``, ``ramp_end = t0 + duration``;
+    rows stacked (v, w)."""
     a, dur, end = _ramp_all(vw, target, acc, dec)
+    ramp_end = t0 + dur
     for _ in range(3):  # a sign change is at most two instant steps: to zero, then to the target
-        instant = t0 + dur <= t0
+        instant = ramp_end <= t0
         if not np.count_nonzero(instant):
             break
         vw = np.where(instant, end, vw)
         a, dur, end = _ramp_all(vw, target, acc, dec)
-    return vw, a, dur, end
+        ramp_end = t0 + dur
+    return vw, a, end, ramp_end
 
 
 _GL_U = np.array([u for u, _ in _GL])
@@ -600,6 +603,7 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
     # per step: heading at its start, v, dv/dt, w, dw/dt, length; noisy: the odometry's frame
     steps: list[tuple[np.ndarray, ...]] = []
     odometry: list[tuple[np.ndarray, ...]] = []
+    cap = None  # min(target_t, deadline), kept until a deadline moves
     while True:
         while landing is not None:
             lands = landing <= t0  # (t0 never passes target_t)
@@ -612,6 +616,7 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
             stopped = stopped & ~lands
             if watchdog:
                 deadline = np.where(lands, t0 + params.watchdog_s, deadline)
+                cap = None
             nxt = nxt + lands
             landing = c_t[rows, nxt]
         if watchdog:
@@ -621,16 +626,18 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
                 stopped = stopped | expired
                 wd = wd + expired
                 deadline = np.where(expired, _INF, deadline)
-        vw, a, dur, end = _settle(vw, target, t0, acc, dec)
+                cap = None
+        vw, a, end, ramp_end = _settle(vw, target, t0, acc, dec)
         moving = t0 < target_t
         if not np.count_nonzero(moving):
             break
-        ramp_end = t0 + dur
-        t_end = np.minimum(np.minimum(target_t, deadline) if watchdog else target_t,
-                           np.minimum(ramp_end[0], ramp_end[1]))
+        if cap is None:  # the end of the run or the watchdog's deadline, whichever comes first
+            cap = np.minimum(target_t, deadline) if watchdog else target_t
+        t_end = np.minimum(cap, np.minimum(ramp_end[0], ramp_end[1]))
         if landing is not None:
             t_end = np.minimum(t_end, landing)
-        t_end = np.where(moving, t_end, t0)
+        # a row already at its time (t0 == target_t) has t_end == t0 here: every bound above is at
+        # or past t0 (landings and deadlines at t0 were taken in, a ramp ends at t0 + dur >= t0)
         dt = t_end - t0
         v, w, av, aw = vw[0], vw[1], a[0], a[1]
         steps.append((th, v, av, w, aw, dt))

@@ -505,7 +505,10 @@ class AgentCore:
         seq = np.array([cmd.seq for cmd in cmds], np.int64)
         estopped = self._estopped[rows]
         # judge(), for every row: an e-stopped robot latches to nobody; a latched one obeys its
-        # controller only; a free one latches to this one unless its token went away
+        # controller only; a free one latches to this one unless its token went away. (judge stays
+        # plain Python for the copies that land alone -- every copy, on a jittered link: judging
+        # those through these arrays made a compensated lossy virtual run 18 % slower. The two
+        # agree: tests/test_agent_group.py runs each robot alone against its group.)
         latched = latch.latched[rows]
         same = np.array([c == ctl for c in latch.ctl[rows].tolist()], bool)
         refused = ctl is not None and ctl in latch.gone

@@ -117,9 +117,13 @@ def children(parent: int) -> list[int]:
 
 
 def snapshot(ctl: int, agents: list[int]) -> tuple[float, float, float]:
-    """(wall time, controller CPU s, agents' CPU s)."""
+    """(wall time, controller CPU s, agents' CPU s); a process gone counts NaN (a run that stopped
+    early takes its agents down before the controller: their CPU over the window is unknown)."""
     t = time.monotonic()
-    return t, cpu_seconds(ctl) or 0.0, sum(cpu_seconds(p) or 0.0 for p in agents)
+    ctl_s = cpu_seconds(ctl)
+    agent_s = [cpu_seconds(p) for p in agents]
+    return (t, math.nan if ctl_s is None else ctl_s,
+            math.nan if None in agent_s else sum(agent_s))
 
 
 # --------------------------------------------------------------------------- real time

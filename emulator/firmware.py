@@ -57,6 +57,8 @@ from emulator.angles import wrap_angle
 from fleet.errors import ConfigError, unknown_choice, unknown_key
 
 __all__ = [
+    "OUTCOMES",
+    "command_outcomes",
     "FirmwareParams",
     "FirmwareState",
     "FirmwareArrays",
@@ -773,7 +775,9 @@ def receive_command(
 
 def command_outcome(estopped: bool, current_seq: int, seq: int) -> str:
     """What the firmware does with command ``seq`` given the one it executes: ``estopped``
-    (ignored), ``stale`` (older), ``duplicate`` (the same) or ``executed``."""
+    (ignored), ``stale`` (older), ``duplicate`` (the same) or ``executed``. (Plain Python: an
+    agent judges every copy that lands alone with it; :func:`command_outcomes` is the same rule
+    over arrays.)"""
     if estopped:
         return "estopped"
     if seq < current_seq:
@@ -781,6 +785,17 @@ def command_outcome(estopped: bool, current_seq: int, seq: int) -> str:
     if seq == current_seq:
         return "duplicate"
     return "executed"
+
+
+#: :func:`command_outcomes`'s codes: the names :func:`command_outcome` gives.
+OUTCOMES = ("executed", "stale", "duplicate", "estopped")
+EXECUTED, STALE, DUPLICATE, ESTOPPED = range(len(OUTCOMES))
+
+
+def command_outcomes(estopped: np.ndarray, current_seq: np.ndarray, seq: np.ndarray) -> np.ndarray:
+    """:func:`command_outcome` of every row, as codes into :data:`OUTCOMES`."""
+    return np.where(estopped, ESTOPPED, np.where(seq < current_seq, STALE,
+                                                 np.where(seq == current_seq, DUPLICATE, EXECUTED)))
 
 
 def estop(params: FirmwareParams, state: FirmwareState, t: float,

@@ -102,9 +102,10 @@ LINK_BATCH_PERIOD_S = wire.LINK_BATCH_PERIOD_S
 ROUTINE_EVENTS = frozenset({"delayed", "dropped", "delivered", "executed", "state_delayed", "state_dropped"})
 _REASON_MAX = 120
 _INF = math.inf
-#: The firmware's verdicts on a command copy, by code (:meth:`AgentCore._deliver_all`).
-_VERDICTS = ("executed", "stale", "duplicate", "estopped", "foreign")
-_EXECUTED, _STALE, _DUPLICATE, _ESTOPPED, _FOREIGN = range(len(_VERDICTS))
+#: The verdicts on a command copy, by code (:meth:`AgentCore._deliver_all`): the firmware's
+#: (:data:`emulator.firmware.OUTCOMES`), then ``foreign``.
+_VERDICTS = (*fw.OUTCOMES, "foreign")
+_FOREIGN = len(fw.OUTCOMES)
 
 
 class ControlLatch:
@@ -519,11 +520,9 @@ class AgentCore:
             latch.ctl[rows[new]] = ctl
         current = self._cmd_seq[rows]
         current[new] = -1
-        # emulator.firmware.command_outcome, vectorised
-        code = np.where(estopped, _ESTOPPED, np.where(seq < current, _STALE, np.where(seq == current, _DUPLICATE,
-                                                                                     _EXECUTED)))
+        code = fw.command_outcomes(estopped, current, seq)
         code[foreign] = _FOREIGN
-        executed = code == _EXECUTED
+        executed = code == fw.EXECUTED
         self._cmd_seq[rows] = np.where(executed, seq, current)
         for c, name in enumerate(_VERDICTS):
             hit = code == c
@@ -536,7 +535,7 @@ class AgentCore:
             seq_k = cmd.seq
             ev = events[k]
             ev.append({"t": td, "event": "delivered", "seq": seq_k})
-            if c == _EXECUTED:
+            if c == fw.EXECUTED:
                 ev.append({"t": td, "event": "executed", "seq": seq_k})
                 pending[k].append((td, seq_k, cmd.v, cmd.w))
             else:

@@ -397,3 +397,15 @@ def test_the_steps_of_a_row_are_summed_in_time_order():
     summed = fw._running_sum(start, steps)
     assert summed.tobytes() == looped.tobytes()
     assert (start + steps.sum(axis=0)).tobytes() != looped.tobytes()  # the data tell the two apart
+
+
+def test_the_verdict_rule_over_arrays_is_the_one_command_rule():
+    """command_outcomes (an agent's batch of copies) names what command_outcome (a copy alone)
+    names, for every e-stop state and every order of the seqs."""
+    from emulator.firmware import OUTCOMES, command_outcome, command_outcomes
+
+    cases = [(e, c, s) for e in (False, True) for c in (-1, 0, 3) for s in (0, 2, 3, 4)]
+    estopped, current, seq = (np.array(column) for column in zip(*cases))
+    got = [OUTCOMES[code] for code in command_outcomes(estopped, current, seq).tolist()]
+    assert got == [command_outcome(e, c, s) for e, c, s in cases]
+    assert set(got) == set(OUTCOMES)

@@ -143,9 +143,9 @@ class LoopSettings:
         return self.n_ticks / self.rate_hz
 
 
-#: The decoders of the samples a loop hands to its sinks (decoded once, in :meth:`ControlLoop.handle`).
-#: The samples the loop decodes once for every consumer; a link batch stays a payload (its
-#: consumers read its events as rows, :func:`fleet.net.wire.link_event_rows`).
+#: The decoders of the samples the loop decodes once for every consumer
+#: (:meth:`ControlLoop._handle_data`); a link batch stays a payload (its consumers read its events
+#: as rows, :func:`fleet.net.wire.link_event_rows`).
 _DECODERS = {wire.STATE: wire.decode_state, wire.TRUTH: wire.decode_truth}
 #: The agents' data samples, handled in runs (:meth:`ControlLoop.handle_all`).
 _DATA_TAGS = frozenset((wire.STATE, wire.TRUTH, wire.LINK))

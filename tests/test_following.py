@@ -122,6 +122,8 @@ def test_many_robots_not_following_make_one_short_line():
     mask = not_following(ages, np.array([rid in foreign for rid in ids]), 1.0)
     events, fault = monitor.following(10.0, mask, ages, foreign)
     assert len(events) == 103 and {e.fields["robot"] for e in events} == {*range(101, 201), 251, 252, 290}
+    edges = {e.fields["robot"]: e.fields["edges"] for e in events}  # each robot's own edges, in the graph's order
+    assert edges[101] == [[100, 101], [101, 102]] and edges[290] == [[289, 290], [290, 291]]
     assert fault.message == ("robots 101-200,251-252,290 not following (runtime.max_state_age_s = 1 s): "
                              "robots 101-200: newest states 1.00-1.01 s old; robots 251-252: no state received; "
                              "robot 290: reports show controller other, not this one; every robot stopped")

@@ -696,7 +696,7 @@ class FleetMonitor:
         new = sorted(now - self.not_following.keys())
         if not new:
             return events, None
-        index = {rid: k for k, rid in enumerate(ids)}
+        index = self._index
         details = []
         by_reason: dict[tuple[str, str | None], list[tuple[int, float]]] = {}  # the fault's line, grouped
         for rid in new:
@@ -714,7 +714,7 @@ class FleetMonitor:
             by_reason.setdefault((reason if math.isfinite(age) or other else "none", other), []).append((rid, age))
             events.append(Event(t, "not_following", {
                 "robot": rid, "reason": reason, "state_age_s": age, "ctl": other,
-                "policy": self.not_following_policy, "edges": [e for e in self.edges if rid in e],
+                "policy": self.not_following_policy, "edges": [self.edges[e] for e in self._edges_of[rid].tolist()],
                 "message": detail}))
         if self.not_following_policy in ("continue", RECORD):
             return events, None

@@ -242,6 +242,7 @@ class AgentCore:
         self._counts = {name: np.zeros(n, np.int64) for name in COUNTERS}
         self._keys = {rid: {leaf: wire.robot_key(fleet_id, rid, leaf) for leaf in (wire.STATE, wire.TRUTH, wire.LINK)}
                       for rid in self.robot_ids}
+        self._truth_keys = [self._keys[rid][wire.TRUTH] for rid in self.robot_ids]
 
     @property
     def n(self) -> int:
@@ -354,14 +355,17 @@ class AgentCore:
             ``message`` is the payload decoded (a ``wire.State``, ``wire.Truth`` or the link
             batch map), for in-process consumers; ``payload`` the exact wire bytes
             (:func:`fleet.net.wire.encode_message`), or None with ``encode=False`` (an
-            in-process transport encodes only what some consumer reads).
+            in-process transport encodes only what some consumer reads). With ``encode=False``
+            the truths of one report instant come as one :class:`fleet.net.wire.TruthRows`
+            (``robot_id`` None, kind :data:`fleet.net.wire.TRUTHS`) where the robots' link
+            batches would follow their own truths.
         """
         self._process(max(float(t), self._now))
         out = self._outbox
         self._outbox = []
         if encode:
             encode_message = wire.encode_message
-            out = [(rid, kind, encode_message(kind, msg), msg) for rid, kind, _, msg in out]
+            out = [(rid, kind, encode_message(kind, msg), msg) for rid, kind, _, msg in _each_robot(out)]
         return out
 
     def next_event_time(self) -> float:
@@ -617,7 +621,6 @@ class AgentCore:
         first, second = self.uplink.transmit_all(rows, tr)
         stopped = (s.stopped | s.estopped).tolist()
         ox, oy, oth = s.ox.tolist(), s.oy.tolist(), wrap_angle(s.otheta).tolist()
-        x, y, th = s.x.tolist(), s.y.tolist(), wrap_angle(s.theta).tolist()
         v, w, cmd_seq = s.v.tolist(), s.w.tolist(), s.cmd_seq.tolist()
         ctls = self.latch.ctl[rows].tolist()
         received = counts["received"][rows]
@@ -628,10 +631,14 @@ class AgentCore:
         first, second = first.tolist(), second.tolist()
         notable, all_events, robot_ids = self._notable, self._events, self.robot_ids
         publications, push, order, out = self._publications, heapq.heappush, self._order, self._outbox.append
-        state_of, truth_of, truth_kind, link_kind = wire.State, wire.Truth, wire.TRUTH, wire.LINK
+        row_list, keys = rows.tolist(), self._truth_keys
+        # the truths first, each robot's link batch after its truth (as one by one)
+        out((None, wire.TRUTHS, None, wire.TruthRows([robot_ids[k] for k in row_list], [keys[k] for k in row_list], tr,
+                                                      s.x, s.y, wrap_angle(s.theta), s.v, s.w)))
+        state_of, link_kind = wire.State, wire.LINK
         dropped, batched = [], []  # rows whose report the uplink lost; rows whose batch went out
-        for k, seq, a, b, sx, sy, sth, tx, ty, tth, sv, sw, cs, stop, ctl, due in zip(
-                rows.tolist(), seqs, first, second, ox, oy, oth, x, y, th, v, w, cmd_seq, stopped, ctls, link_due):
+        for k, seq, a, b, sx, sy, sth, sv, sw, cs, stop, ctl, due in zip(
+                row_list, seqs, first, second, ox, oy, oth, v, w, cmd_seq, stopped, ctls, link_due):
             state = state_of(seq, tr, sx, sy, sth, sv, sw, cs, stop, ctl)
             events = all_events[k]
             if a == _INF and b == _INF:
@@ -643,9 +650,8 @@ class AgentCore:
                         events.append({"t": tr, "event": "state_delayed", "seq": seq, "delay": arrival - tr})
                         push(publications, (arrival, order, k, state))
                         order += 1
-            rid = robot_ids[k]
-            out((rid, truth_kind, None, truth_of(tr, tx, ty, tth, sv, sw)))
             if due or notable[k]:
+                rid = robot_ids[k]
                 out((rid, link_kind, None, {"robot": rid, "stamp": tr, "events": events}))
                 all_events[k] = []
                 notable[k] = False
@@ -659,6 +665,19 @@ class AgentCore:
             self._report_k[rows] += 1
             self._next_report[rows] = self.start_times[rows] + self._report_k[rows] * self.params.report_period_s
             self._first_report = float(self._next_report.min())
+
+
+def _each_robot(outputs: list[tuple[int | None, str, bytes | None, Any]]) -> list[tuple[int, str, bytes | None, Any]]:
+    """``outputs`` with each :class:`~fleet.net.wire.TruthRows` as its robots' own truths, in place."""
+    if not any(kind == wire.TRUTHS for _, kind, _, _ in outputs):
+        return outputs
+    each, truth = [], wire.TRUTH
+    for item in outputs:
+        if item[1] == wire.TRUTHS:
+            each.extend((rid, truth, None, message) for rid, _, message in item[3].messages())
+        else:
+            each.append(item)
+    return each
 
 
 def build_core(config: FleetConfig, robot_ids: Sequence[int], start_times: Any) -> AgentCore:

@@ -67,6 +67,38 @@ def test_a_robot_of_a_group_publishes_what_it_publishes_alone():
     assert {"dropped", "duplicate", "stale", "estop", "estopped", "state_dropped"} <= names
 
 
+def test_in_process_truth_rows_are_the_robots_own_truths():
+    """An in-process transport gets each report instant's truths as one TruthRows: expanded, they
+    are exactly the truth messages the robots publish one by one, each before its link batch."""
+    def run(encode):
+        core, out = agent(IDS), []
+        for k in range(40):
+            t = 0.1 * k + 0.021
+            core.on_commands(t, [(r, cmd(k, t, 0.1 * r, 1.2 + 0.3 * math.cos(0.2 * k * r)), None) for r in core.robot_ids])
+            out.extend(core.advance(t + 0.05, encode=encode))
+        return out
+
+    published = [(rid, kind, payload) for rid, kind, payload, _ in run(True)]
+    in_process, rows = [], 0
+    for rid, kind, _, message in run(False):
+        if kind == wire.TRUTHS:
+            rows += 1
+            in_process.extend((r, wire.TRUTH, wire.encode_truth(m)) for r, _, m in message.messages())
+            assert [key for _, key, _ in message.messages()] == [wire.truth_key("g", r) for r in message.robot_ids]
+        else:
+            assert kind != wire.TRUTH  # no truth travels alone
+            in_process.append((rid, kind, wire.encode_message(kind, message)))
+    assert in_process == published
+    # the truths are each robot's own: without odometry noise a state reports its true pose
+    truths = {(rid, m.stamp): m for rid, kind, p in published if kind == wire.TRUTH for m in [wire.decode_truth(p)]}
+    states = [(rid, wire.decode_state(p)) for rid, kind, p in published if kind == wire.STATE]
+    assert len(states) > 150 and np.ptp([m.theta for m in truths.values()]) > 6.0  # headings wrapped
+    for rid, st in states:
+        assert truths[rid, st.stamp] == wire.Truth(st.stamp, st.x, st.y, st.theta, st.v, st.w)
+    # reports up to 3.971 s: 40 for the robots starting by 0.05 s, 39 for robot 5 (0.097 s)
+    assert rows > 40 and sum(kind == wire.TRUTH for _, kind, _ in published) == 4 * 40 + 39
+
+
 def together(ids, network):
     down, up = NetworkParams.from_config(network).link_groups(ids)
     return AgentCore("g", ids, [[0.3 * r, -0.2 * r, 0.1 * r] for r in ids], AMIGO, down, up, [0.0] * len(ids))

@@ -13,10 +13,13 @@ import numpy as np
 import pytest
 
 from fleet.config import load_config
+from fleet.log.digest import RunDigest
 from fleet.log.layout import parse_robot_topic
 from fleet.log.summary import SummaryReducer, TruthAligner, summarize, truth_trajectory
 from fleet.net import wire
+from fleet.net.samples import Received, expand_rows, received_many_of
 from fleet.run.virtual import run_virtual
+from robot_agent.core import build_core
 
 CONFIGS = "configs"
 
@@ -288,3 +291,41 @@ def test_reports_taken_in_batches_are_each_robots_own_in_order():
         np.testing.assert_array_equal(got[got[:, 0] == k], want[want[:, 0] == k])
     assert len(want) > 200 and np.ptp(want[:, 4]) > 4 * math.pi  # headings were unwrapped
     assert aligner.held().tolist() == np.bincount(want[:, 0].astype(int), minlength=3).tolist()
+
+
+def test_truth_rows_reach_the_aligner_as_the_robots_truths_do(lab):
+    """The digest takes an in-process TruthRows as its columns; fed the robots' own truth samples
+    instead (what a sink that does not take rows gets), it holds the same reports, to the bit."""
+    core = build_core(lab, lab.robot_ids, [0.0, 0.013, 0.05])
+    items = []
+    for k in range(30):
+        for rid, kind, _, message in core.advance(0.1 * k + 0.05, encode=False):
+            key = "" if rid is None else wire.robot_key(lab.fleet_id, rid, kind)
+            items.append(Received(kind, key, 0.1 * k + 0.05, None, message))
+    assert sum(item.tag == wire.TRUTHS for item in items) > 30
+    each = expand_rows(items)
+    assert not any(item.tag == wire.TRUTHS for item in each)
+    assert sum(item.tag == wire.TRUTH for item in each) == 3 * 30
+    digests = []
+    for feed in (items, each, [i for item in items for i in expand_rows([item])]):
+        digest = RunDigest(lab.fleet_id, lab.control, lab.controller.law, lab.runtime.max_state_age_s)
+        digest.received_many(feed)
+        digests.append(np.frombuffer(digest.aligner._buf, float))
+    assert digests[0].size == 5 * 3 * 30
+    np.testing.assert_array_equal(digests[0], digests[1])
+    np.testing.assert_array_equal(digests[0], digests[2])
+
+
+def test_a_sink_that_does_not_take_rows_gets_each_robots_truth():
+    got = []
+
+    class OneByOne:
+        def received(self, item):
+            got.append((item.tag, item.key, item.t, item.message))
+
+    rows = wire.TruthRows([1, 2], ["k1", "k2"], 3.0, np.array([0.5, 1.5]), np.array([0.1, 0.2]),
+                          np.array([0.0, 3.0]), np.array([0.2, 0.3]), np.array([0.0, -0.1]))
+    before = Received(wire.STATE, "s1", 2.9, b"x")
+    received_many_of(OneByOne())([before, Received(wire.TRUTHS, "", 3.1, None, rows)])
+    assert got == [(wire.STATE, "s1", 2.9, None), (wire.TRUTH, "k1", 3.1, wire.Truth(3.0, 0.5, 0.1, 0.0, 0.2, 0.0)),
+                   (wire.TRUTH, "k2", 3.1, wire.Truth(3.0, 1.5, 0.2, 3.0, 0.3, -0.1))]

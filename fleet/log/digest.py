@@ -142,15 +142,24 @@ class RunDigest:
     def received(self, item: Received) -> None:
         self.received_many([item])
 
+    #: it takes an in-process :class:`~fleet.net.wire.TruthRows` as it is (its columns to the aligner)
+    takes_rows = True
+
     def received_many(self, items: list[Received]) -> None:
         """:meth:`received` of each sample, in order."""
         topics = self._topics
-        state, truth, link = wire.STATE, wire.TRUTH, wire.LINK
+        state, truth, link, truth_rows = wire.STATE, wire.TRUTH, wire.LINK, wire.TRUTHS
         on_state, on_link = self.on_state, self.on_link
         t_rid, t_stamp, t_x, t_y, t_theta = truths = ([], [], [], [], [])  # ground truth taken in at once
         for item in items:
             where = topics.get(item.key)
             if where is None:
+                if item.tag == truth_rows:
+                    if t_rid:  # the truths before it first: the aligner takes each robot's in order
+                        self.on_truths(*truths)
+                        t_rid, t_stamp, t_x, t_y, t_theta = truths = ([], [], [], [], [])
+                    rows = item.message
+                    self.on_truths(rows.robot_ids, np.full(len(rows), rows.stamp), rows.x, rows.y, rows.theta)
                 continue
             rid, leaf = where
             message = item.message

@@ -178,6 +178,9 @@ def describe_log_error(exc: LogWriteError, path) -> str:
 class Tee:
     """Hand every record to several sinks, in order."""
 
+    #: each sink gets what it takes (:func:`fleet.net.samples.received_many_of`)
+    takes_rows = True
+
     def __init__(self, *sinks) -> None:
         self.sinks = sinks
         self._received_many = [received_many_of(s) for s in sinks]

@@ -18,6 +18,8 @@ import time
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
+from fleet.net.wire import TRUTH, TRUTHS
+
 __all__ = ["Clock", "WallClock", "Received", "received_many_of", "SampleQueue", "LocalQueue", "StopFlag", "STOP_SIGNALS",
            "stop_on_signals", "streaming_gc", "loop_switch_interval", "LOOP_SWITCH_S"]
 
@@ -136,16 +138,41 @@ class WallClock:
 def received_many_of(sink: Any) -> Callable[[list[Received]], None]:
     """``sink.received_many`` (a batch of samples, in order), or, for a sink whose class has none
     (a test's, or one written for :func:`fleet.run.virtual.run_virtual`), ``sink.received`` of
-    each sample in turn."""
+    each sample in turn.
+
+    A sink whose class does not set ``takes_rows`` gets the robots' own samples in place of each
+    in-process :class:`~fleet.net.wire.TruthRows` (:func:`expand_rows`)."""
     if getattr(type(sink), "received_many", None) is not None:
-        return sink.received_many
-    received = sink.received
+        many = sink.received_many
+    else:
+        received = sink.received
 
-    def each(items: list[Received]) -> None:
-        for item in items:
-            received(item)
+        def many(items: list[Received]) -> None:
+            for item in items:
+                received(item)
 
-    return each
+    if getattr(type(sink), "takes_rows", False):
+        return many
+
+    def expanded(items: list[Received]) -> None:
+        many(expand_rows(items))
+
+    return expanded
+
+
+def expand_rows(items: list[Received]) -> list[Received]:
+    """``items`` with each :class:`~fleet.net.wire.TruthRows` sample as one ``truth`` sample per
+    robot, at its time, in its place (``items`` itself when there is none)."""
+    if not any(item.tag == TRUTHS for item in items):
+        return items
+    out: list[Received] = []
+    for item in items:
+        if item.tag == TRUTHS:
+            t = item.t
+            out.extend(Received(TRUTH, key, t, None, truth) for _, key, truth in item.message.messages())
+        else:
+            out.append(item)
+    return out
 
 
 class SampleQueue:

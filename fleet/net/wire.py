@@ -45,7 +45,7 @@ __all__ = [
     "CMD", "STATE", "ALIVE", "ESTOP", "LINK", "TRUTH", "CONTROLLER", "CLAIM", "LINK_EVENTS",
     "cmd_key", "state_key", "alive_key", "estop_key", "link_key", "truth_key", "robot_key",
     "controller_key", "claim_key", "ctl_of_key",
-    "Command", "State", "Truth",
+    "Command", "State", "Truth", "TRUTHS", "TruthRows",
     "encode_command", "encode_commands", "decode_command", "encode_state", "decode_state",
     "encode_truth", "decode_truth", "encode_link_batch", "decode_link_batch",
     "truth_rows", "link_events", "link_event_rows", "event_rows",
@@ -209,6 +209,40 @@ class Truth(NamedTuple):
     theta: float
     v: float
     w: float
+
+
+#: The kind of a :class:`TruthRows` sample: in process only (on the wire each robot's truth is
+#: its own ``truth`` message).
+TRUTHS = "truths"
+
+
+class TruthRows:
+    """The :class:`Truth` of every robot reporting at one instant, as columns: what an agent
+    group hands an in-process transport (a virtual-time run), where one object per robot and
+    report was the largest share of the run's message handling. A consumer that takes the
+    columns (the summary's aligner) reads them; any other gets the robots' own messages
+    (:meth:`messages`, :func:`fleet.net.samples.expand_rows`), the same values a robot's report
+    carries.
+
+    ``keys`` is the truth key of each robot of ``robot_ids``, by ``rows`` index; ``x``, ``y``,
+    ``theta`` (wrapped), ``v``, ``w`` are (n,) arrays, one entry per robot of ``robot_ids``.
+    """
+
+    __slots__ = ("robot_ids", "keys", "stamp", "x", "y", "theta", "v", "w")
+
+    def __init__(self, robot_ids: list[int], keys: list[str], stamp: float, x, y, theta, v, w) -> None:
+        self.robot_ids, self.keys, self.stamp = robot_ids, keys, stamp
+        self.x, self.y, self.theta, self.v, self.w = x, y, theta, v, w
+
+    def __len__(self) -> int:
+        return len(self.robot_ids)
+
+    def messages(self) -> list[tuple[int, str, Truth]]:
+        """``(robot_id, key, Truth)`` of each robot, in order."""
+        stamp = self.stamp
+        return [(rid, key, Truth(stamp, x, y, th, v, w)) for rid, key, x, y, th, v, w in zip(
+            self.robot_ids, self.keys, self.x.tolist(), self.y.tolist(), self.theta.tolist(), self.v.tolist(),
+            self.w.tolist())]
 
 
 # ------------------------------------------------------------------ codecs

@@ -148,7 +148,7 @@ class LoopSettings:
 #: as rows, :func:`fleet.net.wire.link_event_rows`).
 _DECODERS = {wire.STATE: wire.decode_state, wire.TRUTH: wire.decode_truth}
 #: The agents' data samples, handled in runs (:meth:`ControlLoop.handle_all`).
-_DATA_TAGS = frozenset((wire.STATE, wire.TRUTH, wire.LINK))
+_DATA_TAGS = frozenset((wire.STATE, wire.TRUTH, wire.LINK, wire.TRUTHS))
 
 
 @dataclass(frozen=True)

@@ -143,7 +143,7 @@ class SimFleet:
         keys = self._keys
         put = self.samples.put
         for rid, kind, payload, message in outputs:  # the message travels decoded, in process
-            put(Received(kind, keys[rid][kind], t, payload, message))
+            put(Received(kind, keys[rid][kind] if rid is not None else "", t, payload, message))
 
 
 class VirtualClock:

@@ -90,7 +90,8 @@ from fleet.config import FleetConfig
 from fleet.errors import ConfigError, WireError
 from fleet.net import wire
 
-__all__ = ["AgentCore", "COUNTERS", "LINK_BATCH_PERIOD_S", "ROUTINE_EVENTS", "ControlLatch", "judge", "build_core"]
+__all__ = ["AgentCore", "COUNTERS", "LINK_BATCH_PERIOD_S", "ROUTINE_EVENTS", "ControlLatch", "judge", "build_core",
+           "each_robot"]
 
 #: Names of :meth:`AgentCore.counters`.
 COUNTERS = (
@@ -243,6 +244,7 @@ class AgentCore:
         self._keys = {rid: {leaf: wire.robot_key(fleet_id, rid, leaf) for leaf in (wire.STATE, wire.TRUTH, wire.LINK)}
                       for rid in self.robot_ids}
         self._truth_keys = [self._keys[rid][wire.TRUTH] for rid in self.robot_ids]
+        self._state_keys = [self._keys[rid][wire.STATE] for rid in self.robot_ids]
 
     @property
     def n(self) -> int:
@@ -358,14 +360,15 @@ class AgentCore:
             in-process transport encodes only what some consumer reads). With ``encode=False``
             the truths of one report instant come as one :class:`fleet.net.wire.TruthRows`
             (``robot_id`` None, kind :data:`fleet.net.wire.TRUTHS`) where the robots' link
-            batches would follow their own truths.
+            batches would follow their own truths, and states published at one instant as one
+            :class:`fleet.net.wire.StateRows` (kind :data:`fleet.net.wire.STATES`).
         """
         self._process(max(float(t), self._now))
         out = self._outbox
         self._outbox = []
         if encode:
             encode_message = wire.encode_message
-            out = [(rid, kind, encode_message(kind, msg), msg) for rid, kind, _, msg in _each_robot(out)]
+            out = [(rid, kind, encode_message(kind, msg), msg) for rid, kind, _, msg in each_robot(out)]
         return out
 
     def next_event_time(self) -> float:
@@ -465,9 +468,26 @@ class AgentCore:
                 if tp > t:
                     break
                 _, _, k, state = heapq.heappop(publications)
-                self._counts["reports_published"][k] += 1
-                self._outbox.append((self.robot_ids[k], wire.STATE, None, state))
+                if publications and publications[0][0] == tp:  # a report instant's states, together
+                    self._publish_all(tp, k, state)
+                else:
+                    self._counts["reports_published"][k] += 1
+                    self._outbox.append((self.robot_ids[k], wire.STATE, None, state))
         self._now = t
+
+    def _publish_all(self, tp: float, k: int, state: wire.State) -> None:
+        """Every state due at ``tp`` (the first, ``state`` of row ``k``, popped already), in FIFO
+        order, as one :class:`~fleet.net.wire.StateRows` (:meth:`advance`)."""
+        publications, pop = self._publications, heapq.heappop
+        rows, states = [k], [state]
+        while publications and publications[0][0] == tp:
+            _, _, k, state = pop(publications)
+            rows.append(k)
+            states.append(state)
+        np.add.at(self._counts["reports_published"], rows, 1)
+        robot_ids, keys = self.robot_ids, self._state_keys
+        self._outbox.append((None, wire.STATES, None, wire.StateRows([robot_ids[k] for k in rows],
+                                                                     [keys[k] for k in rows], states)))
 
     def _deliver(self, k: int, td: float, cmd: wire.Command) -> None:
         """A command copy reaches robot k's firmware: its verdict now, its motion at the next
@@ -667,14 +687,17 @@ class AgentCore:
             self._first_report = float(self._next_report.min())
 
 
-def _each_robot(outputs: list[tuple[int | None, str, bytes | None, Any]]) -> list[tuple[int, str, bytes | None, Any]]:
-    """``outputs`` with each :class:`~fleet.net.wire.TruthRows` as its robots' own truths, in place."""
-    if not any(kind == wire.TRUTHS for _, kind, _, _ in outputs):
+def each_robot(outputs: list[tuple[int | None, str, bytes | None, Any]]) -> list[tuple[int, str, bytes | None, Any]]:
+    """``outputs`` with each rows message (:class:`~fleet.net.wire.TruthRows`,
+    :class:`~fleet.net.wire.StateRows`) as its robots' own messages, in place."""
+    rows_of = wire.ROWS_OF
+    if not any(kind in rows_of for _, kind, _, _ in outputs):
         return outputs
-    each, truth = [], wire.TRUTH
+    each = []
     for item in outputs:
-        if item[1] == wire.TRUTHS:
-            each.extend((rid, truth, None, message) for rid, _, message in item[3].messages())
+        single = rows_of.get(item[1])
+        if single is not None:
+            each.extend((rid, single, None, message) for rid, _, message in item[3].messages())
         else:
             each.append(item)
     return each

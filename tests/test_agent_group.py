@@ -67,11 +67,14 @@ def test_a_robot_of_a_group_publishes_what_it_publishes_alone():
     assert {"dropped", "duplicate", "stale", "estop", "estopped", "state_dropped"} <= names
 
 
-def test_in_process_truth_rows_are_the_robots_own_truths():
-    """An in-process transport gets each report instant's truths as one TruthRows: expanded, they
-    are exactly the truth messages the robots publish one by one, each before its link batch."""
+@pytest.mark.parametrize("network", ["noisy", "perfect"])
+def test_in_process_rows_are_the_robots_own_messages(network):
+    """An in-process transport gets each report instant's truths as one TruthRows, and the states
+    published at one instant as one StateRows: expanded, they are exactly the messages the robots
+    publish one by one (each truth before its robot's link batch), and the truths are each
+    robot's own."""
     def run(encode):
-        core, out = agent(IDS), []
+        core, out = (agent(IDS) if network == "noisy" else together(IDS, {})), []
         for k in range(40):
             t = 0.1 * k + 0.021
             core.on_commands(t, [(r, cmd(k, t, 0.1 * r, 1.2 + 0.3 * math.cos(0.2 * k * r)), None) for r in core.robot_ids])
@@ -79,12 +82,13 @@ def test_in_process_truth_rows_are_the_robots_own_truths():
         return out
 
     published = [(rid, kind, payload) for rid, kind, payload, _ in run(True)]
-    in_process, rows = [], 0
+    in_process, rows = [], {wire.TRUTHS: 0, wire.STATES: 0}
     for rid, kind, _, message in run(False):
-        if kind == wire.TRUTHS:
-            rows += 1
-            in_process.extend((r, wire.TRUTH, wire.encode_truth(m)) for r, _, m in message.messages())
-            assert [key for _, key, _ in message.messages()] == [wire.truth_key("g", r) for r in message.robot_ids]
+        if kind in wire.ROWS_OF:
+            rows[kind] += 1
+            single = wire.ROWS_OF[kind]
+            in_process.extend((r, single, wire.encode_message(single, m)) for r, _, m in message.messages())
+            assert [key for _, key, _ in message.messages()] == [wire.robot_key("g", r, single) for r in message.robot_ids]
         else:
             assert kind != wire.TRUTH  # no truth travels alone
             in_process.append((rid, kind, wire.encode_message(kind, message)))
@@ -95,8 +99,11 @@ def test_in_process_truth_rows_are_the_robots_own_truths():
     assert len(states) > 150 and np.ptp([m.theta for m in truths.values()]) > 6.0  # headings wrapped
     for rid, st in states:
         assert truths[rid, st.stamp] == wire.Truth(st.stamp, st.x, st.y, st.theta, st.v, st.w)
-    # reports up to 3.971 s: 40 for the robots starting by 0.05 s, 39 for robot 5 (0.097 s)
-    assert rows > 40 and sum(kind == wire.TRUTH for _, kind, _ in published) == 4 * 40 + 39
+    if network == "noisy":
+        # reports up to 3.971 s: 40 for the robots starting by 0.05 s, 39 for robot 5 (0.097 s)
+        assert rows[wire.TRUTHS] > 40 and len(truths) == 4 * 40 + 39
+    else:  # one report instant for the group: its truths and its states, together
+        assert rows == {wire.TRUTHS: 40, wire.STATES: 40} and len(states) == len(truths) == 5 * 40
 
 
 def together(ids, network):

@@ -34,7 +34,7 @@ from fleet.run.protocol import (
     tick_count,
 )
 from fleet.run.virtual import VIRTUAL_CTL, SimFleet, VirtualClock
-from robot_agent.core import build_core
+from robot_agent.core import build_core, each_robot
 
 IDS = (1, 2, 3)
 EDGES = [[1, 2], [1, 3], [2, 3]]
@@ -181,7 +181,7 @@ class Freezing(SimFleet):
     def _deliver(self, outputs):
         t = self.clock.t
         kept = []
-        for rid, kind, payload, message in outputs:
+        for rid, kind, payload, message in each_robot(outputs):  # each robot's own, not a report instant's rows
             if rid == self.robot and kind == wire.STATE and self.t_freeze <= t < self.t_thaw:
                 if self.other is None:
                     continue

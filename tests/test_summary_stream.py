@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from fleet.config import load_config
+from fleet.config import load_config, load_config_text
 from fleet.log.digest import RunDigest
 from fleet.log.layout import parse_robot_topic
 from fleet.log.summary import SummaryReducer, TruthAligner, summarize, truth_trajectory
@@ -293,27 +293,35 @@ def test_reports_taken_in_batches_are_each_robots_own_in_order():
     assert aligner.held().tolist() == np.bincount(want[:, 0].astype(int), minlength=3).tolist()
 
 
-def test_truth_rows_reach_the_aligner_as_the_robots_truths_do(lab):
-    """The digest takes an in-process TruthRows as its columns; fed the robots' own truth samples
-    instead (what a sink that does not take rows gets), it holds the same reports, to the bit."""
-    core = build_core(lab, lab.robot_ids, [0.0, 0.013, 0.05])
+@pytest.mark.parametrize("starts", [(0.0, 0.013, 0.05), (0.0, 0.0, 0.0)])
+def test_rows_reach_the_digest_as_the_robots_samples_do(lab, starts):
+    """The digest takes an in-process TruthRows as its columns and a StateRows as its stamps; fed
+    the robots' own samples instead (what a sink that does not take rows gets), it holds the same
+    reports and state stamps, to the bit. (Perfect links: the states of one report instant are
+    published together.)"""
+    text = "\n".join(line for line in lab.source_text.splitlines() if not line.startswith(("  downlink", "  uplink")))
+    lab = load_config_text(text)
+    core = build_core(lab, lab.robot_ids, list(starts))
     items = []
     for k in range(30):
         for rid, kind, _, message in core.advance(0.1 * k + 0.05, encode=False):
             key = "" if rid is None else wire.robot_key(lab.fleet_id, rid, kind)
             items.append(Received(kind, key, 0.1 * k + 0.05, None, message))
-    assert sum(item.tag == wire.TRUTHS for item in items) > 30
+    assert sum(item.tag == wire.TRUTHS for item in items) >= 30
+    assert sum(item.tag == wire.STATES for item in items) == (30 if len(set(starts)) == 1 else 0)
     each = expand_rows(items)
-    assert not any(item.tag == wire.TRUTHS for item in each)
-    assert sum(item.tag == wire.TRUTH for item in each) == 3 * 30
+    assert not any(item.tag in wire.ROWS_OF for item in each)
+    assert sum(item.tag == wire.TRUTH for item in each) == sum(item.tag == wire.STATE for item in each) == 3 * 30
     digests = []
     for feed in (items, each, [i for item in items for i in expand_rows([item])]):
         digest = RunDigest(lab.fleet_id, lab.control, lab.controller.law, lab.runtime.max_state_age_s)
         digest.received_many(feed)
-        digests.append(np.frombuffer(digest.aligner._buf, float))
-    assert digests[0].size == 5 * 3 * 30
-    np.testing.assert_array_equal(digests[0], digests[1])
-    np.testing.assert_array_equal(digests[0], digests[2])
+        digests.append((np.frombuffer(digest.aligner._buf, float), list(digest._pending_rows),
+                        list(digest._pending_stamps)))
+    assert digests[0][0].size == 5 * 3 * 30 and len(digests[0][1]) == 3 * 30
+    for other in digests[1:]:
+        np.testing.assert_array_equal(digests[0][0], other[0])
+        assert digests[0][1:] == other[1:]
 
 
 def test_a_sink_that_does_not_take_rows_gets_each_robots_truth():

@@ -142,13 +142,14 @@ class RunDigest:
     def received(self, item: Received) -> None:
         self.received_many([item])
 
-    #: it takes an in-process :class:`~fleet.net.wire.TruthRows` as it is (its columns to the aligner)
+    #: it takes in-process rows as they are (:class:`~fleet.net.wire.TruthRows`: its columns to the
+    #: aligner; :class:`~fleet.net.wire.StateRows`)
     takes_rows = True
 
     def received_many(self, items: list[Received]) -> None:
         """:meth:`received` of each sample, in order."""
         topics = self._topics
-        state, truth, link, truth_rows = wire.STATE, wire.TRUTH, wire.LINK, wire.TRUTHS
+        state, truth, link, truth_rows, state_rows = wire.STATE, wire.TRUTH, wire.LINK, wire.TRUTHS, wire.STATES
         on_state, on_link = self.on_state, self.on_link
         t_rid, t_stamp, t_x, t_y, t_theta = truths = ([], [], [], [], [])  # ground truth taken in at once
         for item in items:
@@ -160,6 +161,9 @@ class RunDigest:
                         t_rid, t_stamp, t_x, t_y, t_theta = truths = ([], [], [], [], [])
                     rows = item.message
                     self.on_truths(rows.robot_ids, np.full(len(rows), rows.stamp), rows.x, rows.y, rows.theta)
+                elif item.tag == state_rows:
+                    for rid, st in zip(item.message.robot_ids, item.message.states):
+                        on_state(rid, st.stamp)
                 continue
             rid, leaf = where
             message = item.message

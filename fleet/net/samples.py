@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
-from fleet.net.wire import TRUTH, TRUTHS
+from fleet.net.wire import ROWS_OF
 
 __all__ = ["Clock", "WallClock", "Received", "received_many_of", "SampleQueue", "LocalQueue", "StopFlag", "STOP_SIGNALS",
            "stop_on_signals", "streaming_gc", "loop_switch_interval", "LOOP_SWITCH_S"]
@@ -141,7 +141,7 @@ def received_many_of(sink: Any) -> Callable[[list[Received]], None]:
     each sample in turn.
 
     A sink whose class does not set ``takes_rows`` gets the robots' own samples in place of each
-    in-process :class:`~fleet.net.wire.TruthRows` (:func:`expand_rows`)."""
+    in-process rows sample (:func:`expand_rows`)."""
     if getattr(type(sink), "received_many", None) is not None:
         many = sink.received_many
     else:
@@ -161,15 +161,17 @@ def received_many_of(sink: Any) -> Callable[[list[Received]], None]:
 
 
 def expand_rows(items: list[Received]) -> list[Received]:
-    """``items`` with each :class:`~fleet.net.wire.TruthRows` sample as one ``truth`` sample per
-    robot, at its time, in its place (``items`` itself when there is none)."""
-    if not any(item.tag == TRUTHS for item in items):
+    """``items`` with each in-process rows sample (:class:`~fleet.net.wire.TruthRows`,
+    :class:`~fleet.net.wire.StateRows`) as one sample per robot, at its time, in its place
+    (``items`` itself when there is none)."""
+    if not any(item.tag in ROWS_OF for item in items):
         return items
     out: list[Received] = []
     for item in items:
-        if item.tag == TRUTHS:
+        single = ROWS_OF.get(item.tag)
+        if single is not None:
             t = item.t
-            out.extend(Received(TRUTH, key, t, None, truth) for _, key, truth in item.message.messages())
+            out.extend(Received(single, key, t, None, message) for _, key, message in item.message.messages())
         else:
             out.append(item)
     return out

@@ -45,7 +45,7 @@ __all__ = [
     "CMD", "STATE", "ALIVE", "ESTOP", "LINK", "TRUTH", "CONTROLLER", "CLAIM", "LINK_EVENTS",
     "cmd_key", "state_key", "alive_key", "estop_key", "link_key", "truth_key", "robot_key",
     "controller_key", "claim_key", "ctl_of_key",
-    "Command", "State", "Truth", "TRUTHS", "TruthRows",
+    "Command", "State", "Truth", "TRUTHS", "TruthRows", "STATES", "StateRows", "ROWS_OF",
     "encode_command", "encode_commands", "decode_command", "encode_state", "decode_state",
     "encode_truth", "decode_truth", "encode_link_batch", "decode_link_batch",
     "truth_rows", "link_events", "link_event_rows", "event_rows",
@@ -243,6 +243,33 @@ class TruthRows:
         return [(rid, key, Truth(stamp, x, y, th, v, w)) for rid, key, x, y, th, v, w in zip(
             self.robot_ids, self.keys, self.x.tolist(), self.y.tolist(), self.theta.tolist(), self.v.tolist(),
             self.w.tolist())]
+
+
+#: The kind of a :class:`StateRows` sample: in process only.
+STATES = "states"
+
+
+class StateRows:
+    """State reports of several robots published at one instant (a report instant's, on links
+    that delay them alike): what an agent group hands an in-process transport in place of one
+    sample per robot (see :class:`TruthRows`). ``keys``, ``states``: each robot's state key and
+    :class:`State`, in publication order (a robot's duplicate copies each in its place)."""
+
+    __slots__ = ("robot_ids", "keys", "states")
+
+    def __init__(self, robot_ids: list[int], keys: list[str], states: list[State]) -> None:
+        self.robot_ids, self.keys, self.states = robot_ids, keys, states
+
+    def __len__(self) -> int:
+        return len(self.robot_ids)
+
+    def messages(self) -> list[tuple[int, str, State]]:
+        """``(robot_id, key, State)`` of each report, in order."""
+        return list(zip(self.robot_ids, self.keys, self.states))
+
+
+#: The per-robot kind of each in-process rows kind.
+ROWS_OF = {TRUTHS: TRUTH, STATES: STATE}
 
 
 # ------------------------------------------------------------------ codecs

@@ -148,7 +148,7 @@ class LoopSettings:
 #: as rows, :func:`fleet.net.wire.link_event_rows`).
 _DECODERS = {wire.STATE: wire.decode_state, wire.TRUTH: wire.decode_truth}
 #: The agents' data samples, handled in runs (:meth:`ControlLoop.handle_all`).
-_DATA_TAGS = frozenset((wire.STATE, wire.TRUTH, wire.LINK, wire.TRUTHS))
+_DATA_TAGS = frozenset((wire.STATE, wire.TRUTH, wire.LINK, wire.TRUTHS, wire.STATES))
 
 
 @dataclass(frozen=True)
@@ -541,10 +541,15 @@ class ControlLoop:
                 except FleetError:
                     pass
         self._received_many(items)
-        state = wire.STATE
+        state, states = wire.STATE, wire.STATES
         for item in items:
-            if item.tag == state:
+            tag = item.tag
+            if tag == state:
                 self._on_state(item)
+            elif tag == states:  # in process: decoded states of known robots (never rejected as malformed)
+                t, take = item.t, self._take_state
+                for rid, state_k in zip(item.message.robot_ids, item.message.states):
+                    take(t, rid, b"", state_k)
 
     def _robot(self, key: str) -> int | None:
         """The robot of a state key (cached for the fleet's own keys; others parsed each time)."""
@@ -579,18 +584,24 @@ class ControlLoop:
     def _on_state(self, item: Received) -> None:
         """A state sample (decoded, recorded) to the controller and the fleet's monitors."""
         rid = self._robot(item.key)
+        message = item.message  # decoded in process: the bytes are not needed (nor encoded)
+        if self._take_state(item.t, rid, item.payload if message is None else b"", message) is False:
+            self._state_rejected(item, rid)
+
+    def _take_state(self, t: float, rid: int | None, payload: bytes, message: wire.State | None) -> bool | None:
+        """Robot ``rid``'s state, received at ``t``, to the controller and the fleet's monitors;
+        False when the controller rejected its payload as malformed."""
         link = self.core.links.get(rid)
         if link is None:
-            return
+            return None
         rejected = link.states_rejected
-        message = item.message  # decoded in process: the bytes are not needed (nor encoded)
-        if self.core.on_state(item.t, rid, item.payload if message is None else b"", message):
+        if self.core.on_state(t, rid, payload, message):
             self.monitor.on_state(rid)
             if self.confirm is not None:
                 st = link.state
-                self.confirm.on_state(item.t, self.core.index[rid], st.v, st.w, st.cmd_seq, st.stopped)
-        elif link.states_rejected > rejected:
-            self._state_rejected(item, rid)
+                self.confirm.on_state(t, self.core.index[rid], st.v, st.w, st.cmd_seq, st.stopped)
+            return True
+        return None if link.states_rejected == rejected else False
 
     def _state_rejected(self, item: Received, rid: int) -> None:
         """Log why a state payload was rejected (the first :data:`MAX_REJECT_EVENTS`)."""

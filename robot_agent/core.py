@@ -622,10 +622,17 @@ class AgentCore:
             rngs = [np.random.Generator(type(g.bit_generator)()) for g in rngs]
             for g, src in zip(rngs, (self._rngs[k] for k in rows.tolist())):
                 g.bit_generator.state = src.bit_generator.state
-        return fw.integrate(self.params, self._fw.take(rows), ct, cs, cv, cw, t, rngs)
+        return fw.integrate(self.params, self._rows_of(rows), ct, cs, cv, cw, t, rngs)
+
+    def _rows_of(self, rows: np.ndarray) -> FirmwareArrays:
+        """The firmware arrays of ``rows`` (sorted, distinct: every index array here is): the
+        arrays themselves when they are every row, as when a whole group reports at once (they
+        are never changed in place, only replaced)."""
+        return self._fw if rows.size == self.n else self._fw.take(rows)
 
     def _integrate(self, rows: np.ndarray, t: float) -> None:
-        self._fw = self._fw.put(rows, self._through_pending(rows, t, commit=True))
+        part = self._through_pending(rows, t, commit=True)
+        self._fw = part if rows.size == self.n else self._fw.put(rows, part)
         for k in rows.tolist():
             self._pending[k] = []
 
@@ -633,7 +640,7 @@ class AgentCore:
         """One report of each robot of ``rows`` at ``tr``: state into its uplink, truth and
         link batch out at once."""
         self._integrate(rows, tr)
-        s = self._fw.take(rows)
+        s = self._rows_of(rows)
         counts = self._counts
         counts["reports_sent"][rows] += 1
         seqs = self._state_seq[rows].tolist()

@@ -219,8 +219,9 @@ class AgentCore:
         self._at_first = 0  # how many robots have that deadline
         self._pending: list[list[tuple[float, int, float, float]]] = [[] for _ in range(n)]
         # queues
-        self._deliveries: list[tuple[float, int, int, wire.Command]] = []
-        self._publications: list[tuple[float, int, int, bytes, wire.State]] = []
+        # (time, order, row, command or state), or (time, order, _MANY, (rows, items))
+        self._deliveries: list[tuple[float, int, int, Any]] = []
+        self._publications: list[tuple[float, int, int, Any]] = []
         self._order = 0  # FIFO tie-break for equal times
         self._report_k = np.zeros(n, np.int64)
         self._next_report = self.start_times.copy()
@@ -294,6 +295,9 @@ class AgentCore:
         sent = np.maximum(t, self.start_times[idx])  # a robot that has not started yet: at its start
         first, second = self.downlink.transmit_all(idx, sent)
         all_events, deliveries, push, order = self._events, self._deliveries, heapq.heappush, self._order
+        # every copy landing at one instant, one each (a link that delays all alike): one queue entry
+        together = (len(rows) > 1 and not np.count_nonzero(first != first[0]) and first[0] != _INF
+                    and not np.count_nonzero(second != _INF))
         lost = []
         for k, cmd, ts, a, b in zip(rows, cmds, sent.tolist(), first.tolist(), second.tolist()):
             events = all_events[k]
@@ -303,8 +307,12 @@ class AgentCore:
                 continue
             for arrival in (a, b) if b != _INF else (a,):
                 events.append({"t": ts, "event": "delayed", "seq": cmd.seq, "delay": arrival - ts})
-                push(deliveries, (arrival, order, k, cmd))
-                order += 1
+                if not together:
+                    push(deliveries, (arrival, order, k, cmd))
+                    order += 1
+        if together:
+            push(deliveries, (float(first[0]), order, _MANY, (rows, cmds)))
+            order += 1
         self._order = order
         if lost:
             np.add.at(counts["dropped"], lost, 1)
@@ -448,12 +456,9 @@ class AgentCore:
                 if td > t:
                     break
                 _, _, k, cmd = heapq.heappop(deliveries)
-                if deliveries and deliveries[0][0] == td:  # a tick's commands land together
-                    batch = [(k, cmd)]
-                    while deliveries and deliveries[0][0] == td:
-                        _, _, k, cmd = heapq.heappop(deliveries)
-                        batch.append((k, cmd))
-                    self._deliver_all(td, batch)
+                if k == _MANY or (deliveries and deliveries[0][0] == td):  # a tick's commands land together
+                    ks, cmds = _taken(k, cmd, deliveries, td)
+                    self._deliver_all(td, ks, cmds)
                 else:
                     self._deliver(k, td, cmd)
             elif tw <= tr and tw <= tp:
@@ -468,22 +473,16 @@ class AgentCore:
                 if tp > t:
                     break
                 _, _, k, state = heapq.heappop(publications)
-                if publications and publications[0][0] == tp:  # a report instant's states, together
-                    self._publish_all(tp, k, state)
+                if k == _MANY or (publications and publications[0][0] == tp):  # a report instant's states
+                    self._publish_all(*_taken(k, state, publications, tp))
                 else:
                     self._counts["reports_published"][k] += 1
                     self._outbox.append((self.robot_ids[k], wire.STATE, None, state))
         self._now = t
 
-    def _publish_all(self, tp: float, k: int, state: wire.State) -> None:
-        """Every state due at ``tp`` (the first, ``state`` of row ``k``, popped already), in FIFO
-        order, as one :class:`~fleet.net.wire.StateRows` (:meth:`advance`)."""
-        publications, pop = self._publications, heapq.heappop
-        rows, states = [k], [state]
-        while publications and publications[0][0] == tp:
-            _, _, k, state = pop(publications)
-            rows.append(k)
-            states.append(state)
+    def _publish_all(self, rows: list[int], states: list[wire.State]) -> None:
+        """States published at one instant, in FIFO order, as one :class:`~fleet.net.wire.StateRows`
+        (:meth:`advance`)."""
         np.add.at(self._counts["reports_published"], rows, 1)
         robot_ids, keys = self.robot_ids, self._state_keys
         self._outbox.append((None, wire.STATES, None, wire.StateRows([robot_ids[k] for k in rows],
@@ -511,18 +510,17 @@ class AgentCore:
             self._set_deadline(k, td + self.params.watchdog_s)
             self._pending[k].append((td, cmd.seq, cmd.v, cmd.w))
 
-    def _deliver_all(self, td: float, batch: list[tuple[int, wire.Command]]) -> None:
-        """Command copies reaching their robots' firmware at one instant, in FIFO order: what
-        :meth:`_deliver` does for each in turn, decided for all of them at once. Copies for one
-        robot twice, of more than one controller, or for a robot whose watchdog expires at this
-        instant go through :meth:`_deliver` one by one (their verdicts depend on each other)."""
-        rows_list = [k for k, _ in batch]
-        cmds = [cmd for _, cmd in batch]
+    def _deliver_all(self, td: float, rows_list: list[int], cmds: list[wire.Command]) -> None:
+        """Command copies (``cmds[i]`` for row ``rows_list[i]``) reaching their robots' firmware
+        at one instant, in FIFO order: what :meth:`_deliver` does for each in turn, decided for
+        all of them at once. Copies for one robot twice, of more than one controller, or for a
+        robot whose watchdog expires at this instant go through :meth:`_deliver` one by one
+        (their verdicts depend on each other)."""
         ctl = cmds[0].ctl
         rows = np.array(rows_list, np.int64)
         if (len(set(rows_list)) < len(rows_list) or any(cmd.ctl != ctl for cmd in cmds)
                 or np.count_nonzero(self._deadline[rows] <= td)):
-            for k, cmd in batch:
+            for k, cmd in zip(rows_list, cmds):
                 self._deliver(k, td, cmd)
             return
         counts, latch = self._counts, self.latch
@@ -645,7 +643,7 @@ class AgentCore:
         counts["reports_sent"][rows] += 1
         seqs = self._state_seq[rows].tolist()
         self._state_seq[rows] += 1
-        first, second = self.uplink.transmit_all(rows, tr)
+        first_a, second_a = first, second = self.uplink.transmit_all(rows, tr)
         stopped = (s.stopped | s.estopped).tolist()
         ox, oy, oth = s.ox.tolist(), s.oy.tolist(), wrap_angle(s.otheta).tolist()
         v, w, cmd_seq = s.v.tolist(), s.w.tolist(), s.cmd_seq.tolist()
@@ -664,6 +662,10 @@ class AgentCore:
                                                       s.x, s.y, wrap_angle(s.theta), s.v, s.w)))
         state_of, link_kind = wire.State, wire.LINK
         dropped, batched = [], []  # rows whose report the uplink lost; rows whose batch went out
+        # every report published at one instant, one copy each: one queue entry (see on_commands)
+        together = (len(row_list) > 1 and not np.count_nonzero(first_a != first_a[0]) and first_a[0] != _INF
+                    and not np.count_nonzero(second_a != _INF))
+        states: list[wire.State] = []
         for k, seq, a, b, sx, sy, sth, sv, sw, cs, stop, ctl, due in zip(
                 row_list, seqs, first, second, ox, oy, oth, v, w, cmd_seq, stopped, ctls, link_due):
             state = state_of(seq, tr, sx, sy, sth, sv, sw, cs, stop, ctl)
@@ -675,14 +677,20 @@ class AgentCore:
                 for arrival in (a, b):
                     if arrival != _INF:
                         events.append({"t": tr, "event": "state_delayed", "seq": seq, "delay": arrival - tr})
-                        push(publications, (arrival, order, k, state))
-                        order += 1
+                        if together:
+                            states.append(state)
+                        else:
+                            push(publications, (arrival, order, k, state))
+                            order += 1
             if due or notable[k]:
                 rid = robot_ids[k]
                 out((rid, link_kind, None, {"robot": rid, "stamp": tr, "events": events}))
                 all_events[k] = []
                 notable[k] = False
                 batched.append(k)
+        if together:
+            push(publications, (float(first_a[0]), order, _MANY, (row_list, states)))
+            order += 1
         self._order = order
         if dropped:
             counts["reports_dropped"][dropped] += 1
@@ -692,6 +700,30 @@ class AgentCore:
             self._report_k[rows] += 1
             self._next_report[rows] = self.start_times[rows] + self._report_k[rows] * self.params.report_period_s
             self._first_report = float(self._next_report.min())
+
+
+#: The row of a queue entry that holds several rows' items at one time: ``(rows, items)``, in
+#: FIFO order (one place in the queue's order: every entry after it comes after all of them).
+_MANY = -1
+
+
+def _taken(k: int, item: Any, queue: list, t: float) -> tuple[list[int], list[Any]]:
+    """Every row and item due at ``t`` in ``queue``, in FIFO order, the first entry (row ``k``,
+    ``item``) popped already."""
+    if k == _MANY:
+        rows, items = list(item[0]), list(item[1])
+    else:
+        rows, items = [k], [item]
+    pop = heapq.heappop
+    while queue and queue[0][0] == t:
+        _, _, k, item = pop(queue)
+        if k == _MANY:
+            rows.extend(item[0])
+            items.extend(item[1])
+        else:
+            rows.append(k)
+            items.append(item)
+    return rows, items
 
 
 def each_robot(outputs: list[tuple[int | None, str, bytes | None, Any]]) -> list[tuple[int, str, bytes | None, Any]]:

@@ -129,10 +129,11 @@ def sent_to_land_at(network, target):
 
 def drive_instants(core, network):
     """Every robot's commands landing at one instant (a tick's), through each of the firmware's
-    verdicts: controller "a" at 10 Hz; "b" beside it for the even ids (two controllers in one
-    instant); "a"'s token gone and back; a repeated and an older seq; a silence long enough for
-    the watchdog, then a new controller "c" (numbering from 1) whose first commands land at the
-    very instant the watchdog expires; an e-stop, then more commands."""
+    verdicts: controller "a" at 10 Hz (twice in two calls at one instant); "b" beside it for the
+    even ids (two controllers in one instant); "a"'s token gone and back; a repeated and an
+    older seq; a silence long enough for the watchdog, then a new controller "c" (numbering from
+    1) whose first commands land at the very instant the watchdog expires; an e-stop, then more
+    commands."""
     out = {rid: [] for rid in core.robot_ids}
     seq, ctl, t = 0, "a", 0.0
     for k in range(60):
@@ -156,6 +157,9 @@ def drive_instants(core, network):
             core.on_controller_alive(t - 0.01, "a")
         if k == 50:
             core.on_estop(t - 0.01)
+        if k in (7, 8):  # a tick's commands in two calls at one instant: they land together all the same
+            core.on_commands(t, [a for a in arrived if a[0] % 2])
+            arrived = [a for a in arrived if not a[0] % 2]
         core.on_commands(t, arrived)
         for rid, kind, payload, _ in core.advance(t + 0.05):
             out[rid].append((kind, payload))

@@ -227,7 +227,10 @@ class AgentCore:
         self._next_report = self.start_times.copy()
         self._first_report = float(self._next_report.min())
         self._state_seq = np.zeros(n, np.int64)
-        self._events: list[list[dict[str, Any]]] = [[] for _ in range(n)]
+        # each robot's link events since its last batch, as (event, t, seq, delay) rows; the
+        # fields beyond those of its few events that have any, by row index (wire.LinkRows)
+        self._events: list[list[tuple[str, float, int, float | None]]] = [[] for _ in range(n)]
+        self._extras: list[dict[int, dict[str, Any]] | None] = [None] * n
         # a robot whose pending events include one not in ROUTINE_EVENTS: its batch goes out at
         # its next report (set by _note, the one way such an event is added)
         self._notable = [False] * n
@@ -284,8 +287,7 @@ class AgentCore:
                     command = decode(payload)
                 except WireError as exc:
                     counts["rejected"][k] += 1
-                    self._note(k, {"t": max(t, float(self.start_times[k])), "event": "rejected", "seq": -1,
-                                   "reason": str(exc)[:_REASON_MAX]})
+                    self._note(k, "rejected", max(t, float(self.start_times[k])), -1, reason=str(exc)[:_REASON_MAX])
                     continue
             rows.append(k)
             cmds.append(command)
@@ -303,10 +305,10 @@ class AgentCore:
             events = all_events[k]
             if a == _INF:
                 lost.append(k)
-                events.append({"t": ts, "event": "dropped", "seq": cmd.seq})
+                events.append(("dropped", ts, cmd.seq, None))
                 continue
             for arrival in (a, b) if b != _INF else (a,):
-                events.append({"t": ts, "event": "delayed", "seq": cmd.seq, "delay": arrival - ts})
+                events.append(("delayed", ts, cmd.seq, arrival - ts))
                 if not together:
                     push(deliveries, (arrival, order, k, cmd))
                     order += 1
@@ -333,7 +335,7 @@ class AgentCore:
         self._deadline[:] = _INF
         self._first_deadline, self._at_first = _INF, self.n
         for k in fresh.tolist():
-            self._note(k, {"t": t, "event": "estop", "seq": int(self._cmd_seq[k])})
+            self._note(k, "estop", t, int(self._cmd_seq[k]))
         if fresh.size:
             self._report(fresh, t, on_grid=False)
 
@@ -345,8 +347,7 @@ class AgentCore:
         self._process(t)
         for k, old in self.latch.on_gone(ctl):
             self._counts["released"][k] += 1
-            self._note(k, {"t": max(t, float(self.start_times[k])), "event": "released",
-                           "seq": int(self._cmd_seq[k]), "ctl": old, "reason": "gone"})
+            self._note(k, "released", max(t, float(self.start_times[k])), int(self._cmd_seq[k]), ctl=old, reason="gone")
 
     def on_controller_alive(self, t: float, ctl: str) -> None:
         """Controller ``ctl``'s liveliness token is there at ``t`` [s] (again)."""
@@ -363,7 +364,8 @@ class AgentCore:
         list of (robot_id, kind, payload, message)
             In order of publication time; ``kind`` is ``"state"``, ``"truth"`` or ``"link"``;
             ``message`` is the payload decoded (a ``wire.State``, ``wire.Truth`` or the link
-            batch map), for in-process consumers; ``payload`` the exact wire bytes
+            batch as a :class:`fleet.net.wire.LinkRows`, which reads like its map), for
+            in-process consumers; ``payload`` the exact wire bytes
             (:func:`fleet.net.wire.encode_message`), or None with ``encode=False`` (an
             in-process transport encodes only what some consumer reads). With ``encode=False``
             the truths of one report instant come as one :class:`fleet.net.wire.TruthRows`
@@ -495,16 +497,16 @@ class AgentCore:
             self._watchdog(float(self._deadline[k]))
         counts, events = self._counts, self._events[k]
         counts["delivered"][k] += 1
-        events.append({"t": td, "event": "delivered", "seq": cmd.seq})
+        events.append(("delivered", td, cmd.seq, None))
         outcome, self._cmd_seq[k] = judge(self.latch, k, bool(self._estopped[k]), int(self._cmd_seq[k]), cmd)
         counts[outcome][k] += 1
         if outcome == "foreign":
-            self._note(k, {"t": td, "event": outcome, "seq": cmd.seq, "ctl": cmd.ctl})
+            self._note(k, outcome, td, cmd.seq, ctl=cmd.ctl)
             return
         if outcome in ROUTINE_EVENTS:
-            events.append({"t": td, "event": outcome, "seq": cmd.seq})
+            events.append((outcome, td, cmd.seq, None))
         else:
-            self._note(k, {"t": td, "event": outcome, "seq": cmd.seq})
+            self._note(k, outcome, td, cmd.seq)
         if outcome == "executed":
             self._cmd_seq[k] = cmd.seq
             self._set_deadline(k, td + self.params.watchdog_s)
@@ -552,18 +554,18 @@ class AgentCore:
                 counts[name][rows[hit]] += 1
         if np.count_nonzero(executed):
             self._set_deadlines(rows[executed], td + self.params.watchdog_s)
-        events, notable, pending = self._events, self._notable, self._pending
+        events, pending = self._events, self._pending
         for k, cmd, c in zip(rows_list, cmds, code.tolist()):
             seq_k = cmd.seq
             ev = events[k]
-            ev.append({"t": td, "event": "delivered", "seq": seq_k})
+            ev.append(("delivered", td, seq_k, None))
             if c == fw.EXECUTED:
-                ev.append({"t": td, "event": "executed", "seq": seq_k})
+                ev.append(("executed", td, seq_k, None))
                 pending[k].append((td, seq_k, cmd.v, cmd.w))
+            elif c == _FOREIGN:
+                self._note(k, "foreign", td, seq_k, ctl=cmd.ctl)
             else:
-                ev.append({"t": td, "event": _VERDICTS[c], "seq": seq_k, "ctl": cmd.ctl} if c == _FOREIGN
-                          else {"t": td, "event": _VERDICTS[c], "seq": seq_k})
-                notable[k] = True
+                self._note(k, _VERDICTS[c], td, seq_k)
 
     def _set_deadlines(self, rows: np.ndarray, value: float) -> None:
         """:meth:`_set_deadline` of every row of ``rows`` (distinct) to one ``value``, in one step."""
@@ -581,9 +583,16 @@ class AgentCore:
             if self._at_first <= 0:
                 self._first_deadline = None
 
-    def _note(self, k: int, event: dict[str, Any]) -> None:
-        """Add an event outside ROUTINE_EVENTS to robot k's batch: the batch is due at its next report."""
-        self._events[k].append(event)
+    def _note(self, k: int, name: str, t: float, seq: int, **extra: Any) -> None:
+        """Add an event outside ROUTINE_EVENTS to robot k's batch (``extra``: its fields beyond
+        ``t``, ``event`` and ``seq``): the batch is due at its next report."""
+        events = self._events[k]
+        if extra:
+            extras = self._extras[k]
+            if extras is None:
+                extras = self._extras[k] = {}
+            extras[len(events)] = extra
+        events.append((name, t, seq, None))
         self._notable[k] = True
 
     def _watchdog(self, tw: float) -> None:
@@ -593,11 +602,10 @@ class AgentCore:
         for k in rows.tolist():
             self._set_deadline(k, _INF)
             self._counts["watchdog_stops"][k] += 1
-            self._note(k, {"t": tw, "event": "watchdog", "seq": int(self._cmd_seq[k])})
+            self._note(k, "watchdog", tw, int(self._cmd_seq[k]))
         for k, old in self.latch.release(rows):
             self._counts["released"][k] += 1
-            self._note(k, {"t": tw, "event": "released", "seq": int(self._cmd_seq[k]), "ctl": old,
-                           "reason": "watchdog"})
+            self._note(k, "released", tw, int(self._cmd_seq[k]), ctl=old, reason="watchdog")
 
     def _through_pending(self, rows: np.ndarray, t: float, commit: bool) -> FirmwareArrays:
         """Rows ``rows`` integrated to ``t`` through their executed commands."""
@@ -660,7 +668,7 @@ class AgentCore:
         # the truths first, each robot's link batch after its truth (as one by one)
         out((None, wire.TRUTHS, None, wire.TruthRows([robot_ids[k] for k in row_list], [keys[k] for k in row_list], tr,
                                                       s.x, s.y, wrap_angle(s.theta), s.v, s.w)))
-        state_of, link_kind = wire.State, wire.LINK
+        state_of, link_kind, link_rows, extras = wire.State, wire.LINK, wire.LinkRows, self._extras
         dropped, batched = [], []  # rows whose report the uplink lost; rows whose batch went out
         # every report published at one instant, one copy each: one queue entry (see on_commands)
         together = (len(row_list) > 1 and not np.count_nonzero(first_a != first_a[0]) and first_a[0] != _INF
@@ -672,11 +680,11 @@ class AgentCore:
             events = all_events[k]
             if a == _INF and b == _INF:
                 dropped.append(k)
-                events.append({"t": tr, "event": "state_dropped", "seq": seq})
+                events.append(("state_dropped", tr, seq, None))
             else:
                 for arrival in (a, b):
                     if arrival != _INF:
-                        events.append({"t": tr, "event": "state_delayed", "seq": seq, "delay": arrival - tr})
+                        events.append(("state_delayed", tr, seq, arrival - tr))
                         if together:
                             states.append(state)
                         else:
@@ -684,8 +692,9 @@ class AgentCore:
                             order += 1
             if due or notable[k]:
                 rid = robot_ids[k]
-                out((rid, link_kind, None, {"robot": rid, "stamp": tr, "events": events}))
+                out((rid, link_kind, None, link_rows(rid, tr, events, extras[k])))
                 all_events[k] = []
+                extras[k] = None
                 notable[k] = False
                 batched.append(k)
         if together:

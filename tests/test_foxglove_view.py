@@ -300,7 +300,8 @@ def test_view_batches_go_by_marshal_and_by_pickle_for_what_marshal_cannot_write(
 
     from fleet.log.viewfile import _pack, _unpack
 
-    plain = [(3, {"t": 1.5, "event": "stop", "robots": [1, 2], "margin": None}), (0, [(1, b"\x80", None)])]
+    plain = [(3, {"t": 1.5, "event": "stop", "robots": [1, 2], "margin": None}), (0, [(1, b"\x80", None)]),
+             (1, "fleet/f/robot/2/link", 1.5, None, 4, (2, 1.5, [("delayed", 1.4, 6, 0.03)], {0: {"ctl": None}}))]
     odd = [(3, {"t": 1.5, "event": "note", "value": Fraction(1, 4)})]
     assert _pack(plain)[:1] == b"M" and _unpack(_pack(plain)) == plain
     assert _pack(odd)[:1] == b"P" and _unpack(_pack(odd)) == odd

@@ -387,6 +387,27 @@ def test_a_link_batch_keeps_every_field_of_its_events():
     assert wire.decode_link_batch(wire.encode_link_batch(2, 3.0, newer))["events"] == newer
 
 
+def test_link_rows_are_the_batch_the_wire_carries():
+    """An agent's link batch kept as rows (wire.LinkRows, in process): read as a map it is the
+    batch its bytes carry, fields in the wire's order, and its rows are those the log's reader
+    takes from the bytes."""
+    rows = [("rejected", 1.0, -1, None), ("foreign", 1.5, 4, None), ("released", 2.0, 5, None),
+            ("delayed", 2.5, 6, 0.03), ("delivered", 2.53, 6, None), ("executed", 2.53, 6, None)]
+    extras = {0: {"reason": "bad payload"}, 1: {"ctl": CTL}, 2: {"ctl": None, "reason": "watchdog"}}
+    batch = wire.LinkRows(2, 3.0, rows, extras)
+    maps = [{"t": 1.0, "event": "rejected", "seq": -1, "reason": "bad payload"},
+            {"t": 1.5, "event": "foreign", "seq": 4, "ctl": CTL},
+            {"t": 2.0, "event": "released", "seq": 5, "ctl": None, "reason": "watchdog"},
+            {"t": 2.5, "event": "delayed", "seq": 6, "delay": 0.03},
+            {"t": 2.53, "event": "delivered", "seq": 6}, {"t": 2.53, "event": "executed", "seq": 6}]
+    data = wire.encode_message(wire.LINK, batch)
+    assert data == wire.encode_link_batch(2, 3.0, maps)
+    assert [list(m) for m in batch["events"]] == [list(m) for m in maps]  # the keys' order too
+    assert (batch["robot"], batch["stamp"]) == (2, 3.0)
+    assert wire.link_rows_of(batch) == rows == wire.link_event_rows(data)
+    assert wire.link_rows_of(wire.decode_link_batch(data)) == rows
+
+
 def _packed_or_refused(pack, obj):
     try:
         return pack(obj)

@@ -178,8 +178,8 @@ class RunDigest:
                     t_y.append(tr.y)
                     t_theta.append(tr.theta)
                 elif leaf == link:
-                    if message is not None:  # in process: the agent's map
-                        on_link(rid, message["events"])
+                    if message is not None:  # in process: the agent's rows (or a map)
+                        on_link(rid, message)
                     else:
                         account = self.links.get(rid)
                         rows = wire.link_event_rows(item.payload)
@@ -212,10 +212,13 @@ class RunDigest:
         if self.ground_truth:
             self.aligner.add_many(robot_ids, stamps, xs, ys, thetas)
 
-    def on_link(self, robot_id: int, events: list) -> None:
+    def on_link(self, robot_id: int, batch: Any) -> None:
+        """A link batch held in process (:func:`fleet.net.wire.link_rows_of`)."""
         account = self.links.get(robot_id)
         if account is not None:
-            account.on_events(events)
+            rows = wire.link_rows_of(batch)
+            if rows:
+                account.on_event_rows(rows)
 
     def estop(self, payload: bytes, t: float) -> None:
         self.estops += 1

@@ -482,8 +482,8 @@ class FleetView:
             elif leaf == wire.TRUTH:
                 tr = message if message is not None else wire.decode_truth(payload)
                 robot.truth = (tr.x, tr.y, tr.theta)
-            elif message is not None:
-                robot.account.on_events(message["events"])
+            elif message is not None:  # in process: the agent's rows (or a map)
+                robot.account.on_event_rows(wire.link_rows_of(message))
             else:  # a payload: its events as rows, without a map each
                 robot.account.on_event_rows(wire.link_event_rows(payload))
         except WireError:

@@ -142,8 +142,9 @@ class ViewFileSink:
 
 
 _COMMANDS, _SAMPLE, _TICK, _EVENT = range(4)
-#: how a sample's message travels: none (its payload), as it is (a link batch's map), a named tuple's fields
-_RAW, _MAP, _STATE, _TRUTH = range(4)
+#: how a sample's message travels: none (its payload), as it is (a link batch's map), a named
+#: tuple's fields, a link batch's rows (wire.LinkRows: robot, stamp, rows, extras)
+_RAW, _MAP, _STATE, _TRUTH, _LINK_ROWS = range(5)
 _TUPLES = {wire.State: _STATE, wire.Truth: _TRUTH}
 _TUPLE_TYPES = {_STATE: wire.State, _TRUTH: wire.Truth}
 
@@ -216,10 +217,13 @@ class ViewFileProcess:
             self._batch.append((_SAMPLE, item.key, item.t, item.payload, _RAW, None))
             return
         form = _TUPLES.get(type(message))
-        if form is None:  # a link batch's map (or another form, which then goes by pickle)
-            self._batch.append((_SAMPLE, item.key, item.t, None, _MAP, message))
-        else:
+        if form is not None:
             self._batch.append((_SAMPLE, item.key, item.t, None, form, tuple(message)))
+        elif type(message) is wire.LinkRows:
+            self._batch.append((_SAMPLE, item.key, item.t, None, _LINK_ROWS,
+                                (message.robot, message.stamp, message.rows, message.extras)))
+        else:  # a link batch's map (or another form, which then goes by pickle)
+            self._batch.append((_SAMPLE, item.key, item.t, None, _MAP, message))
 
     def estop(self, payload: bytes, t: float) -> None:
         pass
@@ -245,7 +249,12 @@ def _write_view(messages: Iterable[bytes], view: FleetView, path: Path, metadata
                 kind = record[0]
                 if kind == _SAMPLE:
                     _, key, t, payload, form, fields = record
-                    message = fields if form <= _MAP else _TUPLE_TYPES[form](*fields)
+                    if form <= _MAP:
+                        message = fields
+                    elif form == _LINK_ROWS:
+                        message = wire.LinkRows(*fields)
+                    else:
+                        message = _TUPLE_TYPES[form](*fields)
                     view.received(key, as_logged(t), payload, message)
                 elif kind == _COMMANDS:
                     for rid, payload, fields in record[1]:

@@ -45,7 +45,7 @@ __all__ = [
     "CMD", "STATE", "ALIVE", "ESTOP", "LINK", "TRUTH", "CONTROLLER", "CLAIM", "LINK_EVENTS",
     "cmd_key", "state_key", "alive_key", "estop_key", "link_key", "truth_key", "robot_key",
     "controller_key", "claim_key", "ctl_of_key",
-    "Command", "State", "Truth", "TRUTHS", "TruthRows", "STATES", "StateRows", "ROWS_OF",
+    "Command", "State", "Truth", "TRUTHS", "TruthRows", "STATES", "StateRows", "ROWS_OF", "LinkRows", "link_rows_of",
     "encode_command", "encode_commands", "decode_command", "encode_state", "decode_state",
     "encode_truth", "decode_truth", "encode_link_batch", "decode_link_batch",
     "truth_rows", "link_events", "link_event_rows", "event_rows",
@@ -270,6 +270,53 @@ class StateRows:
 
 #: The per-robot kind of each in-process rows kind.
 ROWS_OF = {TRUTHS: TRUTH, STATES: STATE}
+
+
+class LinkRows:
+    """One robot's link batch as its agent keeps it: each event a row ``(event, t, seq, delay)``
+    (``delay`` None where the event has none) -- what :class:`fleet.log.accounting.LinkAccount`
+    counts -- and, for the few events with more fields (``reason``, ``ctl``), those fields by row
+    index in ``extras``. In process it travels as it is, where a map per event was built and then
+    turned into a row again; read like a decoded batch (``batch["events"]``) it gives the maps
+    the wire carries (:func:`encode_link_batch`)."""
+
+    __slots__ = ("robot", "stamp", "rows", "extras")
+
+    def __init__(self, robot: int, stamp: float, rows: list[LinkEventRow],
+                 extras: dict[int, dict[str, Any]] | None = None) -> None:
+        self.robot, self.stamp, self.rows, self.extras = robot, stamp, rows, extras
+
+    def events(self) -> list[dict[str, Any]]:
+        """The events as maps, fields in the wire's order: ``t``, ``event``, ``seq``, then
+        ``delay`` or the event's own."""
+        extras = self.extras or {}
+        out = []
+        for i, (name, t, seq, delay) in enumerate(self.rows):
+            event = {"t": t, "event": name, "seq": seq}
+            if delay is not None:
+                event["delay"] = delay
+            extra = extras.get(i)
+            if extra:
+                event.update(extra)
+            out.append(event)
+        return out
+
+    def __getitem__(self, name: str) -> Any:
+        if name == "events":
+            return self.events()
+        if name == "robot":
+            return self.robot
+        if name == "stamp":
+            return self.stamp
+        raise KeyError(name)
+
+
+def link_rows_of(batch: Any) -> list[LinkEventRow]:
+    """The ``(event, t, seq, delay)`` rows of a link batch held in process: a :class:`LinkRows`'
+    own, or those of a decoded map's events (:func:`event_rows`)."""
+    if type(batch) is LinkRows:
+        return batch.rows
+    return event_rows(batch["events"])
 
 
 # ------------------------------------------------------------------ codecs

@@ -581,8 +581,10 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
     noisy = params._noisy
     t0 = s.t
     th, oth = s.theta, s.otheta
-    vw = np.vstack((s.v, s.w))
-    target = np.vstack((s.target_v, s.target_w))
+    # np.array of equal (n,) rows: what np.vstack builds, without its Python-level checks (a
+    # fifth of its time; the stacks were an eighth of a 100-robot integration)
+    vw = np.array((s.v, s.w), float)
+    target = np.array((s.target_v, s.target_w), float)
     acc = np.array([[params.accel_v], [params.accel_w]])
     dec = np.array([[params.decel_v], [params.decel_w]])
     limit = np.array([[params.v_max], [params.w_max]])
@@ -595,7 +597,7 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
         pad = np.full((n, 1), _INF)
         c_t = np.concatenate((np.maximum(c_t, t0[:, None]), pad), axis=1)
         c_seq = np.concatenate((c_seq, np.zeros((n, 1), np.int64)), axis=1)
-        c_target = np.stack((np.concatenate((c_v, pad), axis=1), np.concatenate((c_w, pad), axis=1)))
+        c_target = np.array((np.concatenate((c_v, pad), axis=1), np.concatenate((c_w, pad), axis=1)), float)
         c_target = np.minimum(np.maximum(c_target, -limit[..., None]), limit[..., None])  # clamped
         nxt = np.zeros(n, np.int64)  # index of each row's next command
         rows = np.arange(n)
@@ -659,10 +661,10 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
         t0 = t_end
     x, y, ox, oy = s.x, s.y, s.ox, s.oy
     if steps:
-        dx, dy = _segments(*(np.stack(column) for column in zip(*steps)))
+        dx, dy = _segments(*(np.array(column) for column in zip(*steps)))
         x, y = _running_sum(x, dx), _running_sum(y, dy)
         if noisy:
-            turn, c, sn, scale = (np.stack(column) for column in zip(*odometry))
+            turn, c, sn, scale = (np.array(column) for column in zip(*odometry))
             dx, dy = np.where(turn, c * dx - sn * dy, dx) * scale, np.where(turn, sn * dx + c * dy, dy) * scale
         ox, oy = _running_sum(ox, dx), _running_sum(oy, dy)
     return FirmwareArrays(target_t.copy(), x, y, th, ox, oy, oth, vw[0].copy(), vw[1].copy(), target[0].copy(),

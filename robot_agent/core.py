@@ -102,6 +102,8 @@ LINK_BATCH_PERIOD_S = wire.LINK_BATCH_PERIOD_S
 #: Events that may wait for the next batch; any other goes out with the report it came before.
 ROUTINE_EVENTS = frozenset({"delayed", "dropped", "delivered", "executed", "state_delayed", "state_dropped"})
 _REASON_MAX = 120
+#: dtypes of a pending change's (time, seq, v, w) (AgentCore._through_pending)
+_CHANGE_DTYPES = (float, np.int64, float, float)
 _INF = math.inf
 #: The verdicts on a command copy, by code (:meth:`AgentCore._deliver_all`): the firmware's
 #: (:data:`emulator.firmware.OUTCOMES`), then ``foreign``.
@@ -612,17 +614,21 @@ class AgentCore:
         pending = [self._pending[k] for k in rows.tolist()]
         counts = [len(p) for p in pending]
         width = max(counts, default=0)
-        shape = (rows.size, width)
-        ct, cs = np.full(shape, _INF), np.zeros(shape, np.int64)
-        cv, cw = np.zeros(shape), np.zeros(shape)
-        if width:  # every row's changes into its row, left-aligned, in one assignment per column
-            flat = [change for changes in pending for change in changes]
-            row = np.repeat(np.arange(rows.size), counts)
-            col = np.arange(row.size) - np.repeat(np.cumsum(counts) - counts, counts)
-            ct[row, col] = [c[0] for c in flat]
-            cs[row, col] = [c[1] for c in flat]
-            cv[row, col] = [c[2] for c in flat]
-            cw[row, col] = [c[3] for c in flat]
+        if width == 1 and min(counts) == 1:  # one change each (a tick's command): one column
+            columns = zip(*[changes[0] for changes in pending])
+            ct, cs, cv, cw = (np.array(c, dtype)[:, None] for c, dtype in zip(columns, _CHANGE_DTYPES))
+        else:
+            shape = (rows.size, width)
+            ct, cs = np.full(shape, _INF), np.zeros(shape, np.int64)
+            cv, cw = np.zeros(shape), np.zeros(shape)
+            if width:  # every row's changes into its row, left-aligned, in one assignment per column
+                flat = [change for changes in pending for change in changes]
+                row = np.repeat(np.arange(rows.size), counts)
+                col = np.arange(row.size) - np.repeat(np.cumsum(counts) - counts, counts)
+                ct[row, col] = [c[0] for c in flat]
+                cs[row, col] = [c[1] for c in flat]
+                cv[row, col] = [c[2] for c in flat]
+                cw[row, col] = [c[3] for c in flat]
         rngs = None if self._rngs is None else [self._rngs[k] for k in rows.tolist()]
         if not commit and rngs is not None:  # a look that must not consume the noise streams
             rngs = [np.random.Generator(type(g.bit_generator)()) for g in rngs]

@@ -280,12 +280,15 @@ def test_events_become_log_lines_with_levels():
 
 
 @pytest.mark.process
-def test_the_view_a_child_process_writes_is_the_one_written_in_process(tmp_path):
+@pytest.mark.parametrize("links", ["lossy", "perfect"])
+def test_the_view_a_child_process_writes_is_the_one_written_in_process(tmp_path, links):
     """fleet-sim's view file, built in a child process from the loop's records, is byte for byte
-    the file the in-process sink writes for the same run."""
+    the file the in-process sink writes for the same run. (The child takes a report instant's
+    truths, and on perfect links its states, as one record each; the in-process sink gets each
+    robot's own samples.)"""
     from fleet.log.viewfile import ViewFileProcess
 
-    config = lab_config()
+    config = lab_config() if links == "lossy" else lab_config(network=None)
     with ViewFile(tmp_path / "here.mcap", {"mode": "sampled"}, config.source_text) as vf:
         run_virtual(config, duration_s=4.0, sink=ViewFileSink(fx.FleetView.from_config(config), vf))
     with ViewFileProcess(fx.FleetView.from_config(config), tmp_path / "child.mcap", {"mode": "sampled"},

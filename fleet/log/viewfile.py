@@ -141,7 +141,7 @@ class ViewFileSink:
         pass
 
 
-_COMMANDS, _SAMPLE, _TICK, _EVENT = range(4)
+_COMMANDS, _SAMPLE, _TICK, _EVENT, _TRUTH_ROWS, _STATE_ROWS = range(6)
 #: how a sample's message travels: none (its payload), as it is (a link batch's map), a named
 #: tuple's fields, a link batch's rows (wire.LinkRows: robot, stamp, rows, extras)
 _RAW, _MAP, _STATE, _TRUTH, _LINK_ROWS = range(5)
@@ -211,10 +211,21 @@ class ViewFileProcess:
                                          None if command is None else tuple(command))
                                         for rid, payload, _, command in sent]))
 
+    #: a report instant's rows go to the child as they are (one record, not one per robot)
+    takes_rows = True
+
     def received(self, item: Received) -> None:
         message = item.message
         if message is None:
             self._batch.append((_SAMPLE, item.key, item.t, item.payload, _RAW, None))
+            return
+        tag = item.tag
+        if tag == wire.TRUTHS:
+            self._batch.append((_TRUTH_ROWS, item.t, message.keys, message.stamp, message.x.tolist(),
+                                message.y.tolist(), message.theta.tolist(), message.v.tolist(), message.w.tolist()))
+            return
+        if tag == wire.STATES:
+            self._batch.append((_STATE_ROWS, item.t, message.keys, [tuple(st) for st in message.states]))
             return
         form = _TUPLES.get(type(message))
         if form is not None:
@@ -256,6 +267,16 @@ def _write_view(messages: Iterable[bytes], view: FleetView, path: Path, metadata
                     else:
                         message = _TUPLE_TYPES[form](*fields)
                     view.received(key, as_logged(t), payload, message)
+                elif kind == _TRUTH_ROWS:  # each robot's truth, as the robots' own samples would come
+                    _, t, keys, stamp, *columns = record
+                    t = as_logged(t)
+                    for key, x, y, th, v, w in zip(keys, *columns):
+                        view.received(key, t, None, wire.Truth(stamp, x, y, th, v, w))
+                elif kind == _STATE_ROWS:
+                    _, t, keys, states = record
+                    t = as_logged(t)
+                    for key, fields in zip(keys, states):
+                        view.received(key, t, None, wire.State(*fields))
                 elif kind == _COMMANDS:
                     for rid, payload, fields in record[1]:
                         view.command(rid, payload, None if fields is None else wire.Command(*fields))

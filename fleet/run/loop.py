@@ -514,7 +514,8 @@ class ControlLoop:
     def handle_all(self, items: list[Received]) -> None:
         """Handle a batch of samples in order: each run of states, truths and link batches at
         once (decoded, then recorded in one call to the sink, then the states to the
-        controller), the others one by one between them."""
+        controller; an in-process transport's rows of states, each), the others one by one
+        between them."""
         data: list[Received] = []
         for item in items:
             if item.tag in _DATA_TAGS:

@@ -12,7 +12,10 @@ with two pieces swapped:
 - :class:`SimFleet`: the transport. Commands reach an agent after ``transport_latency_s``
   (0 by default: the link model is the only delay); every agent output (state, truth, link
   batch) lands in the loop's sample queue at its own time, and each agent's liveliness token
-  appears at its start time.
+  appears at its start time. The truths of one report instant, and the states published at
+  one instant, land as one rows sample (:class:`~fleet.net.wire.TruthRows`,
+  :class:`~fleet.net.wire.StateRows`): the loop and the summary digest take them as they are,
+  any other sink gets each robot's own samples (:func:`fleet.net.samples.expand_rows`).
 
 The run therefore follows the real-time protocol step by step (start rule, schedule, stop
 rounds, events, diagnostics); only the controller's compute takes no virtual time. It is

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import os
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 
 def median_wall(fn: Callable[[], object], repeats: int) -> float:
@@ -37,3 +40,30 @@ def interleaved_walls(fns: dict[str, Callable[[], object]], repeats: int) -> dic
             fn()
             times[name].append(time.perf_counter() - t)
     return times
+
+
+def checkouts(repo: Path, baseline: str | None) -> dict[str, Path]:
+    """The checkouts a benchmark times, by the name it prints: this one, and ``baseline`` (another
+    checkout, e.g. ``git worktree add /tmp/old COMMIT``) when given."""
+    roots = {"this checkout": repo}
+    if baseline:
+        roots["baseline " + Path(baseline).name] = Path(baseline).resolve()
+    return roots
+
+
+def run_in(root: Path, code: str, *args: str) -> str:
+    """The last line ``code`` prints, run with ``python -c`` in a fresh process whose imports come
+    from checkout ``root`` (``sys.argv[1]`` is ``root``, then ``args``)."""
+    out = subprocess.run([sys.executable, "-c", code, str(root), *args], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": str(root)})
+    return out.stdout.strip().splitlines()[-1]
+
+
+def alternated(roots: dict[str, Path], measure: Callable[[Path], float], repeats: int) -> dict[str, list[float]]:
+    """``repeats`` measures of every checkout of ``roots``, run for run in turns, so a drift of the
+    machine's speed hits every checkout alike."""
+    values: dict[str, list[float]] = {name: [] for name in roots}
+    for _ in range(repeats):
+        for name, root in roots.items():
+            values[name].append(measure(root))
+    return values

@@ -19,11 +19,11 @@ the share of one core that is.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
-import subprocess
 import sys
 from pathlib import Path
+
+from _timing import alternated, checkouts, run_in
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -64,9 +64,7 @@ print(time.perf_counter() - start)
 
 
 def time_once(root: Path, robots: int, seconds: float) -> float:
-    out = subprocess.run([sys.executable, "-c", _CHILD, str(root), str(robots), repr(seconds)], capture_output=True,
-                         text=True, check=True, env={**os.environ, "PYTHONPATH": str(root)})
-    return float(out.stdout.strip().splitlines()[-1])
+    return float(run_in(root, _CHILD, str(robots), repr(seconds)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,13 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--baseline", help="another checkout, alternated with this one")
     args = parser.parse_args(argv)
-    roots = {"this checkout": REPO}
-    if args.baseline:
-        roots["baseline " + Path(args.baseline).name] = Path(args.baseline).resolve()
-    walls: dict[str, list[float]] = {name: [] for name in roots}
-    for _ in range(args.repeats):
-        for name, root in roots.items():
-            walls[name].append(time_once(root, args.robots, args.seconds))
+    walls = alternated(checkouts(REPO, args.baseline), lambda root: time_once(root, args.robots, args.seconds),
+                       args.repeats)
     print(f"AgentCore, {args.robots} robots, perfect links, {args.seconds:g} s simulated per run, "
           f"median of {args.repeats} (checkouts alternated)")
     print("| code | median s | range s | share of one core |")

@@ -21,11 +21,11 @@ the machine's speed drifts (up to 2x on this VM), so the ratio of each pair is p
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
-import subprocess
 import sys
 from pathlib import Path
+
+from _timing import alternated, checkouts, run_in
 
 REPO = Path(__file__).resolve().parents[1]
 LIMITS_S = {"plain": 1.5, "compensated": 6.0, "compensated-lossy": 6.0}
@@ -50,10 +50,7 @@ print(run.compute_s)
 
 
 def time_once(root: Path, case: str, duration: float) -> float:
-    config = root / "configs" / "grid100.yaml"
-    out = subprocess.run([sys.executable, "-c", _CHILD, str(root), str(config), case, repr(duration)],
-                         capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(root)})
-    return float(out.stdout.strip().splitlines()[-1])
+    return float(run_in(root, _CHILD, str(root / "configs" / "grid100.yaml"), case, repr(duration)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,18 +64,13 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [c for c in cases if c not in LIMITS_S]
     if unknown:
         parser.error(f"--cases: unknown case {unknown[0]!r} (known: {', '.join(LIMITS_S)})")
-    roots = {"this checkout": REPO}
-    if args.baseline:
-        roots["baseline " + Path(args.baseline).name] = Path(args.baseline).resolve()
+    roots = checkouts(REPO, args.baseline)
     print(f"grid100 (100 robots), {args.duration:g} s simulated per run, compute_s, median of {args.repeats} "
           "(checkouts alternated run for run)")
     print("| case | code | median s | range s | x real time | limit | this / baseline, pairs |")
     print("|---|---|---:|---:|---:|---:|---|")
     for case in cases:
-        walls: dict[str, list[float]] = {name: [] for name in roots}
-        for _ in range(args.repeats):
-            for name, root in roots.items():
-                walls[name].append(time_once(root, case, args.duration))
+        walls = alternated(roots, lambda root, case=case: time_once(root, case, args.duration), args.repeats)
         ratios = ""
         if len(roots) == 2:
             mine, base = walls.values()

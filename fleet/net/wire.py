@@ -224,8 +224,8 @@ class TruthRows:
     (:meth:`messages`, :func:`fleet.net.samples.expand_rows`), the same values a robot's report
     carries.
 
-    ``keys`` is the truth key of each robot of ``robot_ids``, by ``rows`` index; ``x``, ``y``,
-    ``theta`` (wrapped), ``v``, ``w`` are (n,) arrays, one entry per robot of ``robot_ids``.
+    ``keys[i]`` is the truth key of robot ``robot_ids[i]``; ``x``, ``y``, ``theta`` (wrapped),
+    ``v``, ``w`` are (n,) arrays with entry ``i`` for that robot.
     """
 
     __slots__ = ("robot_ids", "keys", "stamp", "x", "y", "theta", "v", "w")

@@ -91,6 +91,73 @@ def test_messages_added_in_batches_make_the_same_file():
     assert got == rows  # every message, in the order added, with its fields
 
 
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_every_message_index_entry_points_at_its_message(compression):
+    # many channels per chunk, messages out of log-time order: each chunk's MessageIndex records
+    # (read by the mcap library's stream reader) hold exactly its messages, one record per
+    # channel, in file order, each entry at a message of that channel and log time; the chunk
+    # index points at each record; the statistics count each channel's messages
+    import struct as st
+
+    import lz4.frame  # noqa: F401  (the reader's decompressors)
+    import zstandard
+    from mcap.records import Chunk, ChunkIndex, MessageIndex, Statistics
+    from mcap.stream_reader import StreamReader
+
+    buf = io.BytesIO()
+    w = McapWriter(buf, chunk_size=20_000, compression=compression)
+    w.start("fleet", "test")
+    chans = [w.register_channel(f"c{k}", "msgpack", 0) for k in range(300)]
+    for i in range(6000):
+        w.add_message(chans[(i * 37) % 300], 10_000_000 + 1_000 * i - (5_000 if i % 3 else 0), bytes(i % 40), 0, i)
+    w.finish()
+    data = buf.getvalue()
+    chunks, indexes, chunk_index, stats = [], {}, [], None
+    position = {}
+    for record in StreamReader(io.BytesIO(data), emit_chunks=True).records:
+        if isinstance(record, Chunk):
+            chunks.append(record)
+        elif isinstance(record, MessageIndex):
+            indexes.setdefault(len(chunks) - 1, []).append(record)
+        elif isinstance(record, ChunkIndex):
+            chunk_index.append(record)
+        elif isinstance(record, Statistics):
+            stats = record
+    assert len(chunks) == len(chunk_index) > 10
+    per_channel = {}
+    for k, chunk in enumerate(chunks):
+        body = zstandard.ZstdDecompressor().decompress(chunk.data, chunk.uncompressed_size) \
+            if chunk.compression == "zstd" else chunk.data
+        messages = {}  # offset in the chunk -> (channel, log time)
+        at = 0
+        while at < len(body):
+            opcode, length = st.unpack_from("<BQ", body, at)
+            if opcode == 5:
+                cid, _, log_time = st.unpack_from("<HIQ", body, at + 9)
+                messages[at] = (cid, log_time)
+            at += 9 + length
+        records = indexes[k]
+        assert [r.channel_id for r in records] == sorted({c for c, _ in messages.values()})
+        entries = 0
+        for r in records:
+            offsets = [off for _, off in r.records]
+            assert offsets == sorted(offsets)
+            for log_time, off in r.records:
+                assert messages[off] == (r.channel_id, log_time)
+            entries += len(r.records)
+            per_channel[r.channel_id] = per_channel.get(r.channel_id, 0) + len(r.records)
+        assert entries == len(messages)
+        # the chunk index's offsets: a MessageIndex record of that channel at each
+        offsets = chunk_index[k].message_index_offsets
+        assert sorted(offsets) == [r.channel_id for r in records]
+        for cid, off in offsets.items():
+            opcode, _, got = st.unpack_from("<BQH", data, off)
+            assert (opcode, got) == (7, cid)
+            position[off] = cid
+    assert sum(per_channel.values()) == 6000 and len(position) == sum(len(r) for r in indexes.values())
+    assert stats.channel_message_counts == per_channel == w.disk_counts()
+
+
 def test_sequential_readers_agree():
     buf = io.BytesIO()
     _write(buf)

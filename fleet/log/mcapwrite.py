@@ -92,6 +92,52 @@ def _record(opcode: int, body: bytes) -> bytes:
     return _RECORD.pack(opcode, len(body)) + body
 
 
+#: a MessageIndex record's head (opcode, record length, channel id, entries' length) and a chunk
+#: index's message index offset (channel id, file offset), packed as the file holds them
+_INDEX_HEAD = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("entries", "<u4")])
+_INDEX_OFFSET = np.dtype([("channel", "<u2"), ("offset", "<u8")])
+_ENTRY = 16  # a MessageIndex entry: log time, offset (u64 each)
+
+
+def _message_indexes(chunk: _Chunk, base: int) -> tuple[bytes, bytes, np.ndarray, np.ndarray]:
+    """The MessageIndex records of ``chunk`` (one per channel, by channel id, each channel's
+    messages in file order) when they start at file offset ``base``; the chunk index's offsets
+    of them; the channel ids and their message counts.
+
+    Built as arrays: a 1,000-robot chunk holds about 3,000 channels, and a record of each packed
+    in Python was most of the writer thread's time holding the GIL (10 chunks a second)."""
+    ch = np.frombuffer(chunk.channels, np.uint16)
+    if not ch.size:
+        return b"", b"", ch, ch
+    order = np.argsort(ch, kind="stable")
+    ids, first, counts = np.unique(ch[order], return_index=True, return_counts=True)
+    heads = np.empty(ids.size, _INDEX_HEAD)
+    heads["opcode"] = _MESSAGE_INDEX
+    heads["length"] = 6 + _ENTRY * counts
+    heads["channel"] = ids
+    heads["entries"] = _ENTRY * counts
+    entries = np.empty((order.size, 2), "<u8")
+    entries[:, 0] = np.frombuffer(chunk.times, np.uint64)[order]
+    entries[:, 1] = np.frombuffer(chunk.offsets, np.uint64)[order]
+    # record k starts after k heads and the entries of the channels before it
+    starts = _INDEX_HEAD.itemsize * np.arange(ids.size) + _ENTRY * first
+    out = np.empty(_INDEX_HEAD.itemsize * ids.size + _ENTRY * order.size, np.uint8)
+    is_head = np.zeros(out.size, bool)
+    is_head[(starts[:, None] + np.arange(_INDEX_HEAD.itemsize)).reshape(-1)] = True
+    out[is_head] = heads.view(np.uint8)
+    out[~is_head] = entries.view(np.uint8).reshape(-1)
+    offsets = np.empty(ids.size, _INDEX_OFFSET)
+    offsets["channel"] = ids
+    offsets["offset"] = base + starts
+    return out.tobytes(), offsets.tobytes(), ids, counts
+
+
+def _nonzero(counts: np.ndarray) -> dict[int, int]:
+    """``{channel id: count}`` of the non-zero counts, by channel id."""
+    ids = np.flatnonzero(counts)
+    return dict(zip(ids.tolist(), counts[ids].tolist()))
+
+
 class _Chunk:
     """The open chunk: records, and each message's (channel, log time, offset) for its index."""
 
@@ -144,7 +190,7 @@ class McapWriter:
         self._position = 0  # bytes the stream took
         self._durable = 0  # the end of the last whole record group on disk
         self._salvageable = True  # the file ends at _durable: more records may follow
-        self._disk_counts: dict[int, int] = {}  # messages on disk per channel id
+        self._disk_counts = np.zeros(64, np.int64)  # messages on disk, indexed by channel id
         self._disk_messages = 0
         self._disk_chunks = 0
         self._disk_t_start = -1
@@ -186,7 +232,7 @@ class McapWriter:
     def disk_counts(self) -> dict[int, int]:
         """Messages on disk per channel id."""
         with self._lock:
-            return dict(self._disk_counts)
+            return _nonzero(self._disk_counts)
 
     @property
     def attachments_on_disk(self) -> tuple[str, ...]:
@@ -440,33 +486,18 @@ class McapWriter:
         chunk_record = _record(_CHUNK, body)
         chunk_offset = self._position
         # message indexes: one record per channel of the chunk, (log time, offset) in file order
-        indexes = bytearray()
-        offsets = bytearray()
-        counts: list[tuple[int, int]] = []
-        if chunk.channels:
-            ch = np.frombuffer(chunk.channels, np.uint16)
-            times = np.frombuffer(chunk.times, np.uint64)
-            offs = np.frombuffer(chunk.offsets, np.uint64)
-            order = np.argsort(ch, kind="stable")
-            ids, first = np.unique(ch[order], return_index=True)
-            bounds = np.append(first, order.size)
-            pairs = np.empty((order.size, 2), "<u8")
-            pairs[:, 0] = times[order]
-            pairs[:, 1] = offs[order]
-            base = chunk_offset + len(chunk_record)
-            for cid, a, b in zip(ids.tolist(), bounds[:-1].tolist(), bounds[1:].tolist()):
-                entries = pairs[a:b].tobytes()
-                offsets += struct.pack("<HQ", cid, base + len(indexes))
-                indexes += _RECORD.pack(_MESSAGE_INDEX, 6 + len(entries)) + struct.pack("<HI", cid, len(entries))
-                indexes += entries
-                counts.append((cid, b - a))
+        indexes, offsets, ids, counts = _message_indexes(chunk, chunk_offset + len(chunk_record))
         self._write(chunk_record + indexes)
         self._chunk_indexes += _record(_CHUNK_INDEX, (
             struct.pack("<QQQQ", start, end, chunk_offset, len(chunk_record)) + _U32.pack(len(offsets)) + offsets
             + _U64.pack(len(indexes)) + _string(self.compression) + struct.pack("<QQ", len(packed), len(data))))
         with self._lock:  # on disk now: what the summary section and the callers count
-            for cid, n in counts:
-                self._disk_counts[cid] = self._disk_counts.get(cid, 0) + n
+            if ids.size:
+                if int(ids[-1]) >= self._disk_counts.size:
+                    grown = np.zeros(max(int(ids[-1]) + 1, 2 * self._disk_counts.size), np.int64)
+                    grown[:self._disk_counts.size] = self._disk_counts
+                    self._disk_counts = grown
+                self._disk_counts[ids] += counts  # ids are distinct
             self._disk_messages += len(chunk.channels)
             self._disk_chunks += 1
             if chunk.start >= 0:
@@ -493,7 +524,7 @@ class McapWriter:
         """DataEnd, the summary section of what is on disk, and the footer, in one write."""
         data_end = _record(_DATA_END, _U32.pack(0))
         summary_start = self._position + len(data_end)
-        counts = b"".join(struct.pack("<HQ", cid, n) for cid, n in sorted(self._disk_counts.items()) if n)
+        counts = b"".join(struct.pack("<HQ", cid, n) for cid, n in _nonzero(self._disk_counts).items())
         statistics = _record(_STATISTICS, struct.pack(
             "<QHIIIIQQ", self._disk_messages, len(self._schemas), len(self._channels), len(self._disk_attachments),
             self._disk_metadata, self._disk_chunks, max(self._disk_t_start, 0), self._disk_t_end)

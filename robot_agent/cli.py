@@ -47,7 +47,7 @@ from fleet.config import FleetConfig, load_config
 from fleet.errors import ConfigError, RuntimeFault
 from fleet.idlist import format_id_list, parse_id_list
 from fleet.net import wire
-from fleet.net.samples import Clock, Received, SampleQueue, StopFlag, WallClock, stop_on_signals, streaming_gc
+from fleet.net.samples import Clock, Received, SampleQueue, StopFlag, WallClock, keep_heap, stop_on_signals, streaming_gc
 from fleet.net.transport import (
     add_zenoh_args,
     declare_queue_subscriber,
@@ -326,6 +326,7 @@ def _serve(args: argparse.Namespace, stop: StopFlag) -> int:
                 if args.verbose:
                     print(f"{PROG}: {_robots_text(ids)} of fleet {config.fleet_id!r} up "
                           f"(pid {os.getpid()})", file=sys.stderr, flush=True)
+                keep_heap()
                 with streaming_gc():
                     loop.run(stop, parent_gone)
     except zenoh.ZError as exc:

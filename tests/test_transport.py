@@ -4,12 +4,15 @@ callback-free queues."""
 from __future__ import annotations
 
 import argparse
+import collections
 import json
+import subprocess
+import sys
 import time
 
 import pytest
 import zenoh
-from conftest import free_port, loopback_zenoh_config, write_config
+from conftest import free_port, loopback_zenoh_config, run_python, write_config
 
 from fleet.cli import controller as controller_cli
 from fleet.errors import ConfigError
@@ -418,3 +421,100 @@ def test_a_real_time_loop_runs_with_a_short_switch_interval():
         assert sys.getswitchinterval() == pytest.approx(0.0002, abs=2e-6)
     finally:
         sys.setswitchinterval(before)
+
+
+_HEAP_CHURN = r"""
+import ctypes, json, sys
+
+libc = ctypes.CDLL(None)
+libc.sbrk.restype = ctypes.c_void_p
+libc.sbrk.argtypes = [ctypes.c_long]
+
+
+def memory_map():
+    with open("/proc/self/maps") as f:
+        return sum(1 for _ in f), libc.sbrk(0)
+
+
+def changes(rounds=30):
+    # a loop's allocations: 3 MiB in 100 KiB blocks, made and freed; the process's memory map
+    # looked at before, while they live, and after
+    n = 0
+    for _ in range(rounds):
+        before = memory_map()
+        blocks = [bytearray(100 << 10) for _ in range(30)]
+        during = memory_map()
+        del blocks
+        n += len({before, during, memory_map()}) > 1
+    return n
+
+
+default = changes()  # before any import: glibc's thresholds move with what was freed so far
+from fleet.net.samples import keep_heap
+
+applied = keep_heap()
+changes(1)  # the first block grows the heap once
+print(json.dumps({"default": default, "applied": applied, "kept": changes()}))
+"""
+
+
+@pytest.mark.process
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt and /proc: Linux")
+def test_a_kept_heap_serves_a_loops_blocks_without_changing_the_memory_map():
+    proc = run_python(_HEAP_CHURN, stdout=subprocess.PIPE, text=True)
+    out, _ = proc.communicate(timeout=60)
+    got = json.loads(out)
+    assert got["applied"] is True
+    assert got["default"] == 30  # glibc's defaults: the heap grown and trimmed back every time
+    assert got["kept"] == 0
+
+
+_THREAD_STATES = r"""
+import collections, json, sys, threading, time
+import zenoh
+sys.path.insert(0, "tests")
+from conftest import free_port, loopback_zenoh_config, wait_until
+from fleet.net.transport import declare_queue_subscriber
+
+local = threading.local()
+seen = collections.defaultdict(list)
+
+
+def callback(name):
+    def on_sample(sample):
+        local.calls = getattr(local, "calls", 0) + 1  # survives only while the thread state does
+        seen[name].append((threading.get_ident(), local.calls))
+    return on_sample
+
+
+port = free_port()
+with zenoh.open(loopback_zenoh_config(listen_port=port)) as receiver, \
+        zenoh.open(loopback_zenoh_config(connect_ports=[port])) as sender:
+    plain = receiver.declare_subscriber("t/plain", zenoh.handlers.Callback(callback("plain"), indirect=False))
+    kept = declare_queue_subscriber(receiver, "t/kept", callback("kept"))
+    for name in ("plain", "kept"):  # the plain subscriber first: a kept state would carry over to it
+        assert wait_until(lambda: (sender.put(f"t/{name}", b"") or seen[name]), 10, 0.05)
+        before = len(seen[name])
+        for _ in range(30):
+            sender.put(f"t/{name}", b"")
+            time.sleep(0.005)
+        assert wait_until(lambda: len(seen[name]) >= before + 30, 10)
+    plain.undeclare()
+    kept.undeclare()
+print(json.dumps({k: v for k, v in seen.items()}))
+"""
+
+
+@pytest.mark.process
+def test_zenoh_threads_keep_their_python_thread_state_from_one_sample_to_the_next():
+    # a callback on a Zenoh thread gets a new Python thread state for every sample (its
+    # thread-local data gone each time); declare_queue_subscriber's keeps it
+    proc = run_python(_THREAD_STATES, stdout=subprocess.PIPE, text=True)
+    out, _ = proc.communicate(timeout=60)
+    seen = json.loads(out)
+    assert len(seen["plain"]) >= 30 and {calls for _, calls in seen["plain"]} == {1}
+    per_thread = collections.defaultdict(list)
+    for ident, calls in seen["kept"]:
+        per_thread[ident].append(calls)
+    assert all(calls == list(range(1, len(calls) + 1)) for calls in per_thread.values())
+    assert sum(len(c) for c in per_thread.values()) >= 30 and max(len(c) for c in per_thread.values()) >= 10

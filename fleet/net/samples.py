@@ -21,7 +21,8 @@ from typing import Any, Protocol, runtime_checkable
 from fleet.net.wire import ROWS_OF
 
 __all__ = ["Clock", "WallClock", "Received", "received_many_of", "SampleQueue", "LocalQueue", "StopFlag", "STOP_SIGNALS",
-           "stop_on_signals", "streaming_gc", "loop_switch_interval", "LOOP_SWITCH_S"]
+           "stop_on_signals", "streaming_gc", "loop_switch_interval", "LOOP_SWITCH_S", "keep_heap", "KEPT_HEAP",
+           "keep_thread_state"]
 
 #: The signals that stop a run (or a sweep) cleanly.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -334,6 +335,68 @@ def loop_switch_interval(interval_s: float = LOOP_SWITCH_S):
         yield
     finally:
         sys.setswitchinterval(previous)
+
+
+#: glibc ``mallopt`` parameters of :func:`keep_heap`, and their values: the heap is never given
+#: back (``M_TRIM_THRESHOLD``), grows in 64 MiB steps (``M_TOP_PAD``), and blocks up to 32 MiB
+#: (glibc's largest threshold) come from it instead of mmap of their own (``M_MMAP_THRESHOLD``).
+KEPT_HEAP = {"M_TRIM_THRESHOLD": (-1, 1 << 40), "M_TOP_PAD": (-2, 64 << 20), "M_MMAP_THRESHOLD": (-3, 32 << 20)}
+
+
+def keep_heap() -> bool:
+    """Make this process's C heap grow in large steps and never shrink, so that a real-time loop
+    makes no memory-mapping system calls once it is warm (the practice of real-time Linux
+    programs: ``mallopt``, as the ROS 2 real-time guides set it). True where applied (glibc).
+
+    Why: with glibc's defaults the controller's loop moved its heap's end (``brk``) about 20
+    times a second, growing a few hundred KiB and trimming a few MiB back. Each such call
+    changes the process's memory map under its exclusive lock, and waits for any kernel thread
+    walking the process's pages -- here DAMON's page scanner (kdamond, run by the VM's host for
+    proactive reclaim). Beside two busy processes the loop's thread sat in that wait
+    (uninterruptible, ``brk`` -> ``vma_prepare``) for up to 263 ms, its Zenoh receive threads
+    behind it on page faults: the stalls that missed ticks. Memory stays at its high-water mark,
+    which a controller that runs for hours reaches in its first minute. Applies to the whole
+    process, for its remaining life."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to set
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    ok = True
+    for param, value in KEPT_HEAP.values():
+        ok &= mallopt(param, min(value, 2**31 - 1)) == 1
+    return ok
+
+
+_pinned = threading.local()
+
+
+def keep_thread_state(callback: Callable[[Any], None]) -> Callable[[Any], None]:
+    """``callback``, for calls from threads Python did not start (Zenoh's), keeping each such
+    thread's Python thread state from one call to the next.
+
+    A native thread calling into Python gets a thread state for that call only
+    (``PyGILState_Ensure``/``Release``): CPython 3.11 creates it, maps a 16 KiB frame stack for
+    it, and unmaps and deletes both on return. An agent's command callbacks did that hundreds of
+    times a second (two memory-map system calls each, which wait behind the kernel's page
+    scanner as :func:`keep_heap` describes). On a thread's first call the state is pinned (one
+    ``PyGILState_Ensure`` never released), so later calls only take the GIL. The states live
+    until the interpreter ends; Zenoh's threads are a fixed pool."""
+    import ctypes
+
+    ensure = ctypes.pythonapi.PyGILState_Ensure
+
+    def pinned(sample: Any) -> None:
+        if not getattr(_pinned, "done", False):
+            ensure()  # with the GIL held: only counts this thread's state once more
+            _pinned.done = True
+        callback(sample)
+
+    return pinned
 
 
 #: Young-generation threshold while a loop streams messages (CPython's default is 700).

@@ -25,7 +25,7 @@ from typing import Any
 import zenoh
 
 from fleet.errors import ConfigError
-from fleet.net.samples import Received
+from fleet.net.samples import Received, keep_thread_state
 
 #: Settings applied unless the ``zenoh`` config block or a ``--zenoh-config`` file sets them.
 DEFAULT_SETTINGS: dict[str, Any] = {
@@ -347,9 +347,11 @@ def declare_queue_subscriber(session: zenoh.Session, key: str, callback: Any) ->
     zenoh-python runs a plain Python callback on a Python thread of its own per subscriber
     (``indirect``), woken for every sample: an agent of 250 robots has 250 such threads, and their
     wake-ups were over half of its CPU. Our callbacks only stamp the time and append to a
-    :class:`fleet.net.samples.SampleQueue` (never block, never call Zenoh), so they run directly.
+    :class:`fleet.net.samples.SampleQueue` (never block, never call Zenoh), so they run directly,
+    each Zenoh thread keeping its Python thread state from one sample to the next
+    (:func:`fleet.net.samples.keep_thread_state`).
     """
-    return session.declare_subscriber(key, zenoh.handlers.Callback(callback, indirect=False))
+    return session.declare_subscriber(key, zenoh.handlers.Callback(keep_thread_state(callback), indirect=False))
 
 
 def declare_realtime_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

@@ -66,6 +66,7 @@ from fleet.net.samples import (
     Received,
     StopFlag,
     WallClock,
+    keep_heap,
     loop_switch_interval,
     streaming_gc,
 )
@@ -450,6 +451,7 @@ class RealtimeRun:
                                                        zenoh_config=opts.agent_zenoh_config,
                                                        zenoh_mode=opts.agent_zenoh_mode)
                 try:
+                    keep_heap()
                     with streaming_gc(), loop_switch_interval():
                         return self._drive()
                 finally:

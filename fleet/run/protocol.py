@@ -606,6 +606,8 @@ class FleetMonitor:
     def stale_edges(self) -> list[bool]:
         """Per edge: it touches a lost robot or one not following."""
         bad = self.lost | self.not_following.keys()
+        if not bad:  # every tick of a healthy run: no per-edge Python
+            return [False] * len(self.edges)
         return [i in bad or j in bad for i, j in self.edges]
 
     def edge_weights(self, t: float, edge_margin: np.ndarray | None) -> EdgeWeights | None:

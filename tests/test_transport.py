@@ -401,6 +401,40 @@ def test_sample_queue_loses_no_wake_up_between_threads():
     assert small.dropped == 2 and [i.t for i in small.drain()] == [0.0, 1.0, 2.0]
 
 
+def test_streaming_gc_is_set_by_the_outermost_block_and_restored_by_the_last_to_leave():
+    # a virtual run inside a sweep's thread and another beside it: overlapping blocks leave the
+    # collector as it was found, frozen objects back in its scans
+    import gc
+    import threading
+
+    from fleet.net.samples import STREAMING_GC_THRESHOLD, streaming_gc
+
+    before = gc.get_threshold()
+    try:
+        gc.set_threshold(700, 10, 10)
+        entered, leave = threading.Event(), threading.Event()
+
+        def other():
+            with streaming_gc():
+                entered.set()
+                leave.wait(10)
+
+        thread = threading.Thread(target=other)
+        with streaming_gc():
+            assert gc.get_threshold() == STREAMING_GC_THRESHOLD and gc.get_freeze_count() > 0
+            thread.start()
+            assert entered.wait(10)
+        assert gc.get_threshold() == STREAMING_GC_THRESHOLD  # the other block still runs
+        leave.set()
+        thread.join(10)
+        assert gc.get_threshold() == (700, 10, 10) and gc.get_freeze_count() == 0
+        with pytest.raises(RuntimeError), streaming_gc():
+            raise RuntimeError
+        assert gc.get_threshold() == (700, 10, 10) and gc.get_freeze_count() == 0
+    finally:
+        gc.set_threshold(*before)
+
+
 def test_a_real_time_loop_runs_with_a_short_switch_interval():
     """Inside, the interpreter hands the GIL over within LOOP_SWITCH_S (never longer than it was);
     the previous interval comes back on exit, an exception's too."""

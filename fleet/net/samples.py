@@ -411,12 +411,24 @@ def streaming_gc():
     allocations instead of 700. Every decoded msgpack map is a container that counts towards a
     collection, so at 1,000 robots the default settings spent about a quarter of the
     controller's ingest in the collector. Reference cycles are still collected, only later.
-    Restores the previous thresholds on exit."""
-    previous = gc.get_threshold()
-    gc.freeze()
-    gc.set_threshold(*STREAMING_GC_THRESHOLD)
+    Restores the previous thresholds on exit. Nested or on several threads at once, the
+    outermost entry sets them and the last exit restores them."""
+    with _streaming_lock:
+        _streaming_depth[0] += 1
+        if _streaming_depth[0] == 1:
+            _streaming_previous[:] = gc.get_threshold()
+            gc.freeze()
+            gc.set_threshold(*STREAMING_GC_THRESHOLD)
     try:
         yield
     finally:
-        gc.set_threshold(*previous)
-        gc.unfreeze()
+        with _streaming_lock:
+            _streaming_depth[0] -= 1
+            if _streaming_depth[0] == 0:
+                gc.set_threshold(*_streaming_previous)
+                gc.unfreeze()
+
+
+_streaming_lock = threading.Lock()
+_streaming_depth = [0]  # streaming_gc blocks entered and not yet left, in this process
+_streaming_previous: list[int] = []  # the thresholds the outermost one found

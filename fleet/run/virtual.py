@@ -46,7 +46,7 @@ from fleet.log.recorder import McapRecorder
 from fleet.log.runlog import McapRunLog, Tee
 from fleet.log.summary import Trajectory
 from fleet.net import wire
-from fleet.net.samples import LocalQueue, Received, SampleQueue
+from fleet.net.samples import LocalQueue, Received, SampleQueue, streaming_gc
 from fleet.run.core import ControllerCore
 from fleet.run.loop import TAG_ALIVE, ControlLoop, LoopOutcome, LoopSettings, TickRecord
 from fleet.run.protocol import RECORD, START_PHASE, Fault, tick_count
@@ -282,7 +282,8 @@ def run_virtual(
                        [list(e) for e in config.formation.edges_ids], observers=[on_tick] if on_tick else (),
                        fault_check=fault_check)
     start = time.perf_counter()
-    outcome = loop.run()
+    with streaming_gc():  # as the real-time loops: the run's short-lived rows, not the models, scanned
+        outcome = loop.run()
     compute_s = time.perf_counter() - start
     if outcome.fault is not None:
         raise RuntimeFault(f"virtual run: {outcome.fault.message}")

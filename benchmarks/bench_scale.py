@@ -53,6 +53,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from _timing import median_wall  # noqa: E402
+from sched_sample import report as sched_report  # noqa: E402
 from stall_dump import STALL_S  # noqa: E402
 
 from fleet.config import parse_config  # noqa: E402
@@ -171,6 +172,10 @@ def run_realtime(n: int, duration: float, per_agent: int, workdir: Path, network
             h.wait()
 
 
+#: ``--sched-sample``: ``sched_sample.py`` beside every controller (its threads' states, and
+#: kernel stacks while uninterruptible, every 5 ms: ``<run>.sched.json`` beside its log)
+SCHED_SAMPLE = False
+
 #: ``--stall-dumps``: run the controller through ``stall_dump.py`` (its threads' stacks written to
 #: ``<run>.stalls.txt`` whenever its loop is quiet for ``stall_dump.STALL_S``)
 STALL_DUMPS = False
@@ -187,6 +192,9 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
            "--log", str(log_path), "--robots-per-agent", str(per_agent)]
     with open(out_path, "wb") as out, open(err_path, "wb") as err:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=env, cwd=workdir)
+    sched_path = log_path.with_suffix(".sched.json")
+    sampler = subprocess.Popen([sys.executable, str(Path(__file__).with_name("sched_sample.py")), str(proc.pid),
+                                str(sched_path)]) if SCHED_SAMPLE else None
     try:
         deadline = time.monotonic() + 180
         while "all robots up" not in err_path.read_text(errors="replace"):
@@ -212,6 +220,15 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
     if code != 0:  # a fault (e.g. an overloaded controller): reported as the run's result, and the bench goes on
         lines = err_path.read_text(errors="replace").strip().splitlines()
         print(f"bench: the {n}-robot run exited {code}: {lines[-1] if lines else ''}", file=sys.stderr)
+    longest_d_ms = math.nan
+    if sampler is not None:
+        sampler.wait(60)
+        rep = sched_report(sched_path)
+        longest_d_ms = 1e3 * rep["main_longest_d_s"]
+        for spell in rep["spells"]:
+            if spell["length_s"] >= 0.05:
+                print(f"bench: {spell['thread']} of the {n}-robot run uninterruptible for "
+                      f"{1e3 * spell['length_s']:.0f} ms: {spell['stack'] or '(no stack: not root)'}", file=sys.stderr)
     if STALL_DUMPS and dump_path.exists() and (dumps := dump_path.read_text().count("Timeout (")):
         print(f"bench: {dumps} stall dump(s) of the {n}-robot run in {dump_path}", file=sys.stderr)
     log = read_messages(log_path)
@@ -231,6 +248,7 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
         "lateness_max_ms": 1e3 * summary["tick_lateness_s"]["max"],
         # the loop's longest quiet spell: a stall shows here, not in the lateness of the ticks it skipped
         "longest_tick_gap_ms": 1e3 * float(np.diff(tick_times).max()) if tick_times.size > 1 else math.nan,
+        "longest_d_spell_ms": longest_d_ms,  # --sched-sample: the loop's thread uninterruptible
         "tick_compute_p50_ms": pct(compute, 50), "tick_compute_p99_ms": pct(compute, 99),
         "latency_p50_ms": pct(lat, 50), "latency_p99_ms": pct(lat, 99), "latency_max_ms": max(lat, default=math.nan),
         "put_latency_p50_ms": pct(lat_put, 50), "put_latency_p99_ms": pct(lat_put, 99),
@@ -339,16 +357,23 @@ def print_compensation(rows: list[dict]) -> None:
               f"| {r['comp_cpu_s']:.2f} s |")
 
 
+def _ms(value: float) -> str:
+    """A time in ms, ``-`` when not measured (NaN)."""
+    return "-" if math.isnan(value) else f"{value:.0f} ms"
+
+
 def print_runs(rows: list[dict], duration: float) -> None:
     print(f"\nReal-time runs, 10 Hz, {duration:g} s each (summary figures; CPU as % of one core)")
-    head = ("robots", "law", "link", "seed", "busy", "ticks", "missed", "longest tick gap", "compute p99", "ctl CPU",
+    head = ("robots", "law", "link", "seed", "busy", "ticks", "missed", "longest tick gap", "loop in D (longest)",
+            "compute p99", "ctl CPU",
             "agents CPU", "fresh <= 2 periods", "queue dropped", "delivery", "worst margin", "violations",
             "stopped by", "log summary equal")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in rows:
         print(f"| {r['robots']} | {r['law']} | {r['link']} | {r['seed']} | {r['busy']} | {r['ticks']} "
-              f"| {r['missed']} | {r['longest_tick_gap_ms']:.0f} ms | {r['summary_compute_p99_ms']:.2f} ms "
+              f"| {r['missed']} | {r['longest_tick_gap_ms']:.0f} ms | {_ms(r.get('longest_d_spell_ms', math.nan))} "
+              f"| {r['summary_compute_p99_ms']:.2f} ms "
               f"| {r['summary_cpu_pct']:.0f} % "
               f"| {r['cpu_agents_pct']:.0f} % | {100 * r['fresh_share']:.1f} % | {r['queue_dropped']} "
               f"| {r['delivery_ratio']:.3f} | {r['worst_margin']:+.3f} | {', '.join(r['violations']) or 'none'} "
@@ -426,12 +451,16 @@ def main(argv=None) -> int:
     parser.add_argument("--skip-law", action="store_true")
     parser.add_argument("--keep", metavar="DIR", help="keep configs, logs and outputs in DIR")
     parser.add_argument("--json", metavar="FILE", help="write every number as JSON")
+    parser.add_argument("--sched-sample", action="store_true",
+                        help="sample the controller's threads from /proc every 5 ms (sched_sample.py; "
+                             "<run>.sched.json beside its log) and report its loop's uninterruptible spells")
     parser.add_argument("--stall-dumps", action="store_true",
                         help=f"write the controller's thread stacks whenever its loop is quiet for {STALL_S:g} s "
                              "(<run>.stalls.txt beside its log; see stall_dump.py)")
     args = parser.parse_args(argv)
-    global STALL_DUMPS
+    global STALL_DUMPS, SCHED_SAMPLE
     STALL_DUMPS = args.stall_dumps
+    SCHED_SAMPLE = args.sched_sample
     if args.duration < 4:
         parser.error("--duration must be at least 4 s (the CPU window skips the first and last second)")
     print(f"host: {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, Python "

@@ -220,15 +220,6 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
     if code != 0:  # a fault (e.g. an overloaded controller): reported as the run's result, and the bench goes on
         lines = err_path.read_text(errors="replace").strip().splitlines()
         print(f"bench: the {n}-robot run exited {code}: {lines[-1] if lines else ''}", file=sys.stderr)
-    longest_d_ms = math.nan
-    if sampler is not None:
-        sampler.wait(60)
-        rep = sched_report(sched_path)
-        longest_d_ms = 1e3 * rep["main_longest_d_s"]
-        for spell in rep["spells"]:
-            if spell["length_s"] >= 0.05:
-                print(f"bench: {spell['thread']} of the {n}-robot run uninterruptible for "
-                      f"{1e3 * spell['length_s']:.0f} ms: {spell['stack'] or '(no stack: not root)'}", file=sys.stderr)
     if STALL_DUMPS and dump_path.exists() and (dumps := dump_path.read_text().count("Timeout (")):
         print(f"bench: {dumps} stall dump(s) of the {n}-robot run in {dump_path}", file=sys.stderr)
     log = read_messages(log_path)
@@ -236,6 +227,20 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
     diagnostics = list(log.topic(DIAGNOSTICS_TOPIC))
     compute = [m.decode().get("compute_s", math.nan) * 1e3 for m in diagnostics]
     tick_times = np.array([m.log_time_s for m in diagnostics])
+    longest_d_ms = math.nan
+    if sampler is not None:
+        sampler.wait(60)
+        rep = sched_report(sched_path)
+        # the loop's spells between its first and last tick (the log's fsync at close comes after)
+        during = [sp for sp in rep["spells"] if sp["tid"] == proc.pid and tick_times.size
+                  and tick_times[0] <= sp["start"] <= tick_times[-1]]
+        longest_d_ms = 1e3 * max((sp["length_s"] for sp in during), default=0.0)
+        for spell in rep["spells"]:
+            if spell["length_s"] >= 0.05:
+                when = "during the ticks" if spell in during else "outside the ticks"
+                print(f"bench: {spell['thread']} of the {n}-robot run uninterruptible for "
+                      f"{1e3 * spell['length_s']:.0f} ms {when}: {spell['stack'] or '(no stack: not root)'}",
+                      file=sys.stderr)
     if b is None:
         ctl_pct = agents_pct = math.nan
     else:
@@ -248,7 +253,7 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
         "lateness_max_ms": 1e3 * summary["tick_lateness_s"]["max"],
         # the loop's longest quiet spell: a stall shows here, not in the lateness of the ticks it skipped
         "longest_tick_gap_ms": 1e3 * float(np.diff(tick_times).max()) if tick_times.size > 1 else math.nan,
-        "longest_d_spell_ms": longest_d_ms,  # --sched-sample: the loop's thread uninterruptible
+        "longest_d_spell_ms": longest_d_ms,  # --sched-sample: the loop's thread uninterruptible, during the ticks
         "tick_compute_p50_ms": pct(compute, 50), "tick_compute_p99_ms": pct(compute, 99),
         "latency_p50_ms": pct(lat, 50), "latency_p99_ms": pct(lat, 99), "latency_max_ms": max(lat, default=math.nan),
         "put_latency_p50_ms": pct(lat_put, 50), "put_latency_p99_ms": pct(lat_put, 99),
@@ -364,7 +369,7 @@ def _ms(value: float) -> str:
 
 def print_runs(rows: list[dict], duration: float) -> None:
     print(f"\nReal-time runs, 10 Hz, {duration:g} s each (summary figures; CPU as % of one core)")
-    head = ("robots", "law", "link", "seed", "busy", "ticks", "missed", "longest tick gap", "loop in D (longest)",
+    head = ("robots", "law", "link", "seed", "busy", "ticks", "missed", "longest tick gap", "loop in D (longest, ticking)",
             "compute p99", "ctl CPU",
             "agents CPU", "fresh <= 2 periods", "queue dropped", "delivery", "worst margin", "violations",
             "stopped by", "log summary equal")

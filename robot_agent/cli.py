@@ -457,6 +457,7 @@ def _serve_arcos(args: argparse.Namespace, stop: StopFlag, config: FleetConfig,
                         name, cls, sub = core.client.robot_id_strings or ("?", "?", "?")
                         print(f"{PROG}: robot {rid} of fleet {config.fleet_id!r} up (pid {os.getpid()}): "
                               f"ARCOS robot {name!r} ({cls}/{sub}) on {spec}", file=sys.stderr, flush=True)
+                    keep_heap()  # as the emulating agent: no memory-map calls to wait in while it runs a robot
                     loop.run(stop, parent_gone)
             except BaseException:  # a fault (a silent robot may still listen), Zenoh, a bug: stop it if it can
                 _leave(core, link, clock, spec)

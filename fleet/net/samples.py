@@ -340,19 +340,19 @@ def loop_switch_interval(interval_s: float = LOOP_SWITCH_S):
 #: glibc ``mallopt`` parameters of :func:`keep_heap`, and their values: the heap is never given
 #: back (``M_TRIM_THRESHOLD``), grows in 64 MiB steps (``M_TOP_PAD``), and blocks up to 32 MiB
 #: (glibc's largest threshold) come from it instead of mmap of their own (``M_MMAP_THRESHOLD``).
-KEPT_HEAP = {"M_TRIM_THRESHOLD": (-1, 1 << 40), "M_TOP_PAD": (-2, 64 << 20), "M_MMAP_THRESHOLD": (-3, 32 << 20)}
+KEPT_HEAP = {"M_TRIM_THRESHOLD": (-1, 2**31 - 1), "M_TOP_PAD": (-2, 64 << 20), "M_MMAP_THRESHOLD": (-3, 32 << 20)}
 
 
 def keep_heap() -> bool:
     """Make this process's C heap grow in large steps and never shrink, so that a real-time loop
-    makes no memory-mapping system calls once it is warm (the practice of real-time Linux
-    programs: ``mallopt``, as the ROS 2 real-time guides set it). True where applied (glibc).
+    makes no memory-mapping system calls once it is warm (``mallopt``, as real-time Linux
+    programs set it). True where applied (glibc).
 
     Why: with glibc's defaults the controller's loop moved its heap's end (``brk``) about 20
     times a second, growing a few hundred KiB and trimming a few MiB back. Each such call
     changes the process's memory map under its exclusive lock, and waits for any kernel thread
-    walking the process's pages -- here DAMON's page scanner (kdamond, run by the VM's host for
-    proactive reclaim). Beside two busy processes the loop's thread sat in that wait
+    walking the process's pages -- here DAMON's page scanner (kdamond, which this VM's kernel
+    runs for proactive reclaim). Beside two busy processes the loop's thread sat in that wait
     (uninterruptible, ``brk`` -> ``vma_prepare``) for up to 263 ms, its Zenoh receive threads
     behind it on page faults: the stalls that missed ticks. Memory stays at its high-water mark,
     which a controller that runs for hours reaches in its first minute. Applies to the whole
@@ -368,7 +368,7 @@ def keep_heap() -> bool:
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     ok = True
     for param, value in KEPT_HEAP.values():
-        ok &= mallopt(param, min(value, 2**31 - 1)) == 1
+        ok &= mallopt(param, value) == 1
     return ok
 
 

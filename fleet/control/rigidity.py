@@ -325,7 +325,14 @@ class RigidityGram:
             incidence = sparse.csr_matrix((np.tile([1.0, -1.0], n_edges), (rows, self.edges.reshape(-1))),
                                           shape=(n_edges, self.n))
             signs = (incidence @ incidence.T).tocoo()
-            self._rows, self._cols, self._signs = signs.row, signs.col, signs.data
+            # the entries in the order of R R^T's compressed columns, and that structure, kept:
+            # each eigenvalue builds its matrix from the values alone (a COO -> CSC conversion
+            # per call was a sixth of the solve)
+            csc = sparse.csc_matrix((np.arange(1.0, signs.nnz + 1.0), (signs.row, signs.col)),
+                                    shape=(n_edges, n_edges))
+            order = csc.data.astype(np.int64) - 1
+            self._rows, self._cols, self._signs = signs.row[order], signs.col[order], signs.data[order]
+            self._indices, self._indptr = csc.indices.copy(), csc.indptr.copy()
         self._v0 = np.ones(n_edges)  # ARPACK's start vector: fixed, so a result never depends on call history
 
     def edge_vectors(self, positions: np.ndarray) -> np.ndarray:
@@ -367,7 +374,7 @@ class RigidityGram:
         import scipy.sparse.linalg as sparse_linalg
 
         vals = self._signs * np.einsum("kc,kc->k", p[self._rows], p[self._cols])
-        gram = sparse.csc_matrix((vals, (self._rows, self._cols)), shape=(self.n_edges, self.n_edges))
+        gram = sparse.csc_matrix((vals, self._indices, self._indptr), shape=(self.n_edges, self.n_edges))
         try:
             w = sparse_linalg.eigsh(gram, k=1, sigma=0.0, which="LM", v0=self._v0, ncv=ARPACK_NCV,
                                     return_eigenvectors=False)

@@ -230,14 +230,12 @@ def _run_realtime(n, duration, per_agent, raw, cfg, log_path, err_path, out_path
     longest_d_ms = math.nan
     if sampler is not None:
         sampler.wait(60)
-        rep = sched_report(sched_path)
         # the loop's spells between its first and last tick (the log's fsync at close comes after)
-        during = [sp for sp in rep["spells"] if sp["tid"] == proc.pid and tick_times.size
-                  and tick_times[0] <= sp["start"] <= tick_times[-1]]
-        longest_d_ms = 1e3 * max((sp["length_s"] for sp in during), default=0.0)
+        rep = sched_report(sched_path, (tick_times[0], tick_times[-1]) if tick_times.size else (math.inf, math.inf))
+        longest_d_ms = 1e3 * rep["main_longest_d_s"]
         for spell in rep["spells"]:
             if spell["length_s"] >= 0.05:
-                when = "during the ticks" if spell in during else "outside the ticks"
+                when = "during the ticks" if spell["in_window"] else "outside the ticks"
                 print(f"bench: {spell['thread']} of the {n}-robot run uninterruptible for "
                       f"{1e3 * spell['length_s']:.0f} ms {when}: {spell['stack'] or '(no stack: not root)'}",
                       file=sys.stderr)

@@ -87,11 +87,12 @@ def _frames(stack: str, depth: int = 5) -> str:
     return " < ".join(names[:depth])
 
 
-def report(path: Path) -> dict:
+def report(path: Path, window: tuple[float, float] | None = None) -> dict:
     """The uninterruptible spells of at least :data:`SPELL_MIN_S` (per thread: start, length,
-    and the most common kernel stack in them) and the kernel threads' most common stacks, from
-    a file :func:`sample` wrote. ``main_longest_d_s``: the longest spell of the process's
-    first thread (a controller's loop)."""
+    the most common kernel stack in them, and whether it started inside ``window``, wall-clock
+    seconds, None: everywhere) and the kernel threads' most common stacks, from a file
+    :func:`sample` wrote. ``main_longest_d_s``: the longest spell of the process's first thread
+    (a controller's loop) inside ``window`` (its ticks: the log's fsync at close is after them)."""
     data = json.loads(path.read_text())
     pid, names = data["pid"], {int(k): v for k, v in data["names"].items()}
     by_thread = collections.defaultdict(list)
@@ -109,10 +110,11 @@ def report(path: Path) -> dict:
                     inside = collections.Counter(_frames(s) for ts, name, s in stacks
                                                  if name == names[tid] and start <= ts <= t)
                     spells.append({"thread": names[tid], "tid": tid, "start": start, "length_s": t - start,
-                                   "stack": inside.most_common(1)[0][0] if inside else ""})
+                                   "stack": inside.most_common(1)[0][0] if inside else "",
+                                   "in_window": window is None or window[0] <= start <= window[1]})
                 start = None
     kernel = collections.Counter(f"{name}: {_frames(s)}" for _, name, s in stacks if name.startswith(_KERNEL_THREADS))
-    main = [s["length_s"] for s in spells if s["tid"] == pid]
+    main = [s["length_s"] for s in spells if s["tid"] == pid and s["in_window"]]
     return {"spells": sorted(spells, key=lambda s: s["start"]), "main_longest_d_s": max(main, default=0.0),
             "kernel_threads": kernel.most_common(5)}
 
@@ -124,7 +126,10 @@ def main() -> int:
     parser.add_argument("--report", action="store_true", help="print the spells of a sampled file")
     args = parser.parse_args()
     if args.report:
-        rep = report(args.out)
+        try:
+            rep = report(args.out)
+        except (OSError, ValueError, KeyError) as exc:  # missing, unreadable or not a sampled file
+            parser.error(f"cannot read {args.out}: {exc}")
         for s in rep["spells"]:
             print(f"{s['thread']} (tid {s['tid']}): D for {1e3 * s['length_s']:.0f} ms at {s['start']:.3f}: {s['stack']}")
         for line, count in rep["kernel_threads"]:

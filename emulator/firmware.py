@@ -486,27 +486,45 @@ def _arcs(th, v0, w0, dt):
 
 def _segments(th, v0, av, w0, aw, dt):
     """:func:`_segment` for arrays of one shape (the kernel, without the broadcasting; called
-    with floating-point errors ignored)."""
+    with floating-point errors ignored).
+
+    A segment of no length (``dt == 0``: a row of a group already at its time, while others
+    still move) moves by ``-0.0``, computed for nothing: ``x + (-0.0)`` is ``x`` to the bit for
+    every ``x``, so the row's sums are those of the robot alone, which takes no such step (the
+    formulas give ``+-0.0``, and ``-0.0 + 0.0`` would turn a coordinate of exactly -0.0 into
+    +0.0). In a fleet's firmware replay a fifth of the segments had no length."""
     no_aw = aw == 0.0
     constant = (av == 0.0) & no_aw
     still = (w0 == 0.0) & no_aw  # no turn
+    length = dt != 0.0
     n_constant = np.count_nonzero(constant)
-    if n_constant == constant.size:  # every segment an arc (or a line, or a rest): no masks
+    n_length = np.count_nonzero(length)
+    if n_constant == constant.size and n_length == length.size:  # every segment an arc (or a line, or a rest)
         return _arcs(th, v0, w0, dt)
-    dx = np.zeros(th.shape)
-    dy = np.zeros(th.shape)
+    dx = np.full(th.shape, -0.0)
+    dy = np.full(th.shape, -0.0)
+    # each kind computed on its own elements only (every element is its own sum)
     if n_constant:
-        ax, ay = _arcs(th, v0, w0, dt)
-        dx = np.where(constant, ax, dx)
-        dy = np.where(constant, ay, dy)
-    line = ~constant & still
+        at = np.flatnonzero(constant & length)
+        if at.size:
+            ax, ay = _arcs(*(a.ravel()[at] for a in (th, v0, w0, dt)))
+            dx.ravel()[at] = ax
+            dy.ravel()[at] = ay
+    line = ~constant & still & length
     if np.count_nonzero(line):
         d = v0 * dt + 0.5 * av * dt * dt
         dx = np.where(line, d * np.cos(th), dx)
         dy = np.where(line, d * np.sin(th), dy)
-    curve = ~constant & ~still & ~((v0 == 0.0) & (av == 0.0))
-    if np.count_nonzero(curve):  # quadrature on the curves only (each element is its own sum)
-        at = np.flatnonzero(curve)
+    curve = ~constant & ~still & length
+    at = np.flatnonzero(curve)
+    rest = (v0 == 0.0) & (av == 0.0)  # a turn on the spot
+    if at.size:
+        rest_at = rest.ravel()[at]
+        if np.count_nonzero(rest_at):
+            dx.ravel()[at[rest_at]] = 0.0
+            dy.ravel()[at[rest_at]] = 0.0
+            at = at[~rest_at]
+    if at.size:  # quadrature on the curves only
         gx, gy = _gl_kernel(*(a.ravel()[at] for a in (th, v0, av, w0, aw, dt)))
         dx.ravel()[at] = gx
         dy.ravel()[at] = gy
@@ -576,10 +594,17 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
     Two passes: the velocities, headings and step lengths do not depend on the position, so
     the loop over segment steps computes only those (and the odometry's draws); the
     displacement of every row over every step is then one vectorised call over (steps, rows),
-    summed step after step in order, so each row's arithmetic is the one-step-at-a-time one."""
+    summed step after step in order, so each row's arithmetic is the one-step-at-a-time one.
+
+    A large array drops the rows already at their time from the loop once a quarter of them
+    are (:data:`COMPACT_MIN_ROWS`): a replay of many candidates runs as many steps as its
+    longest row, and the others took steps of no length through all of them. A dropped row
+    keeps the values it has when it arrives, where the robot alone stops too; its steps of no
+    length move it by -0.0, which leaves every sum as it is (:func:`_segments`)."""
     n = s.n
     noisy = params._noisy
     t0 = s.t
+    target_full = target_t
     th, oth = s.theta, s.otheta
     # np.array of equal (n,) rows: what np.vstack builds, without its Python-level checks (a
     # fifth of its time; the stacks were an eighth of a 100-robot integration)
@@ -608,6 +633,8 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
     steps: list[tuple[np.ndarray, ...]] = []
     odometry: list[tuple[np.ndarray, ...]] = []
     cap = None  # min(target_t, deadline), kept until a deadline moves
+    idx = None  # the rows still in the loop, once some were dropped (None: every row)
+    done: dict[str, np.ndarray] | None = None  # the final values, row by row as rows are dropped
     while True:
         while landing is not None:
             lands = landing <= t0  # (t0 never passes target_t)
@@ -633,8 +660,32 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
                 cap = None
         vw, a, end, ramp_end = _settle(vw, target, t0, acc, dec)
         moving = t0 < target_t
-        if not np.count_nonzero(moving):
+        n_moving = np.count_nonzero(moving)
+        if not n_moving:
             break
+        size = moving.size
+        if size >= COMPACT_MIN_ROWS and 4 * n_moving <= 3 * size:
+            keep, gone = np.flatnonzero(moving), np.flatnonzero(~moving)
+            if done is None:
+                done = {"theta": s.theta.copy(), "otheta": s.otheta.copy(), "v": s.v.copy(), "w": s.w.copy(),
+                        "target_v": s.target_v.copy(), "target_w": s.target_w.copy(),
+                        "last_cmd_t": s.last_cmd_t.copy(), "cmd_seq": s.cmd_seq.copy(),
+                        "watchdog_stops": s.watchdog_stops.copy(), "stopped": s.stopped.copy()}
+            _keep_final(done, gone if idx is None else idx[gone], gone, th, oth, vw, target, last_cmd_t, cmd_seq,
+                        wd, stopped)
+            idx = keep if idx is None else idx[keep]
+            t0, target_t, th, oth = t0[keep], target_t[keep], th[keep], oth[keep]
+            vw, a, end, ramp_end, target = vw[:, keep], a[:, keep], end[:, keep], ramp_end[:, keep], target[:, keep]
+            stopped, wd, cmd_seq, last_cmd_t, deadline = (stopped[keep], wd[keep], cmd_seq[keep], last_cmd_t[keep],
+                                                          deadline[keep])
+            if cap is not None:
+                cap = cap[keep]
+            if landing is not None:
+                c_t, c_seq, c_target, nxt, landing = c_t[keep], c_seq[keep], c_target[:, keep], nxt[keep], landing[keep]
+                rows = np.arange(keep.size)
+            if noisy:
+                rngs = [rngs[k] for k in keep.tolist()]
+            moving = np.ones(keep.size, bool)
         if cap is None:  # the end of the run or the watchdog's deadline, whichever comes first
             cap = np.minimum(target_t, deadline) if watchdog else target_t
         t_end = np.minimum(cap, np.minimum(ramp_end[0], ramp_end[1]))
@@ -644,7 +695,7 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
         # or past t0 (landings and deadlines at t0 were taken in, a ramp ends at t0 + dur >= t0)
         dt = t_end - t0
         v, w, av, aw = vw[0], vw[1], a[0], a[1]
-        steps.append((th, v, av, w, aw, dt))
+        steps.append((idx, th, v, av, w, aw, dt))
         dth = (w + 0.5 * aw * dt) * dt
         th_new = th + dth
         if noisy:
@@ -654,21 +705,58 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
             turn = oth != body
             dth = dth.copy()
             scale = _noise(params, rngs, np.flatnonzero(moving), dth, np.abs((v + 0.5 * av * dt) * dt))
-            odometry.append((turn, np.cos(rot), np.sin(rot), scale))
+            odometry.append((idx, turn, np.cos(rot), np.sin(rot), scale))
         th = th_new
         oth = oth + dth
         vw = np.where(t_end >= ramp_end, end, vw + a * dt)
         t0 = t_end
     x, y, ox, oy = s.x, s.y, s.ox, s.oy
     if steps:
-        dx, dy = _segments(*(np.array(column) for column in zip(*steps)))
+        # th, v, av, w, aw, dt of every row at every step: a dropped row's steps have no length
+        columns = _step_columns(steps, n, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)) if done is not None else \
+            [np.array(column) for column in list(zip(*steps))[1:]]
+        dx, dy = _segments(*columns)
         x, y = _running_sum(x, dx), _running_sum(y, dy)
         if noisy:
-            turn, c, sn, scale = (np.array(column) for column in zip(*odometry))
+            turn, c, sn, scale = (_step_columns(odometry, n, (False, 1.0, 0.0, 1.0)) if done is not None else
+                                  [np.array(column) for column in list(zip(*odometry))[1:]])
             dx, dy = np.where(turn, c * dx - sn * dy, dx) * scale, np.where(turn, sn * dx + c * dy, dy) * scale
         ox, oy = _running_sum(ox, dx), _running_sum(oy, dy)
-    return FirmwareArrays(target_t.copy(), x, y, th, ox, oy, oth, vw[0].copy(), vw[1].copy(), target[0].copy(),
-                          target[1].copy(), last_cmd_t, cmd_seq, wd, stopped, s.estopped)
+    if done is None:
+        return FirmwareArrays(target_t.copy(), x, y, th, ox, oy, oth, vw[0].copy(), vw[1].copy(), target[0].copy(),
+                              target[1].copy(), last_cmd_t, cmd_seq, wd, stopped, s.estopped)
+    _keep_final(done, idx, slice(None), th, oth, vw, target, last_cmd_t, cmd_seq, wd, stopped)
+    return FirmwareArrays(np.broadcast_to(target_full, (n,)).copy(), x, y, done["theta"], ox, oy, done["otheta"],
+                          done["v"], done["w"], done["target_v"], done["target_w"], done["last_cmd_t"],
+                          done["cmd_seq"], done["watchdog_stops"], done["stopped"], s.estopped)
+
+
+#: Rows from which :func:`advance_all` drops the rows already at their time from its loop (below
+#: it, numpy's per-call overhead is most of a step's cost, and dropping rows costs calls)
+COMPACT_MIN_ROWS = 128
+
+
+def _keep_final(done: dict[str, np.ndarray], into, rows, th, oth, vw, target, last_cmd_t, cmd_seq, wd,
+                stopped) -> None:
+    """The final values of the loop's ``rows`` (an index or a slice) into rows ``into`` of ``done``."""
+    done["theta"][into], done["otheta"][into] = th[rows], oth[rows]
+    done["v"][into], done["w"][into] = vw[0, rows], vw[1, rows]
+    done["target_v"][into], done["target_w"][into] = target[0, rows], target[1, rows]
+    done["last_cmd_t"][into], done["cmd_seq"][into] = last_cmd_t[rows], cmd_seq[rows]
+    done["watchdog_stops"][into], done["stopped"][into] = wd[rows], stopped[rows]
+
+
+def _step_columns(steps: list[tuple], n: int, fill: tuple) -> list[np.ndarray]:
+    """(steps, n) arrays of the loop's recorded ``(idx, column...)`` steps, each step's values
+    at its rows ``idx`` (None: every row) and ``fill`` elsewhere."""
+    out = [np.full((len(steps), n), f) for f in fill]
+    for i, (idx, *values) in enumerate(steps):
+        for a, value in zip(out, values):
+            if idx is None:
+                a[i] = value
+            else:
+                a[i, idx] = value
+    return out
 
 
 def command_all(params: FirmwareParams, s: FirmwareArrays, seq: Any, v: Any, w: Any) -> FirmwareArrays:

@@ -205,6 +205,42 @@ def test_firmware_rows_are_independent_of_their_neighbours():
     assert tuple(getattr(one, f) for f in fields) == tuple(float(getattr(together, f)[0]) for f in fields)
 
 
+
+def _bits(s: FirmwareArrays, k: int) -> list[bytes]:
+    """Row k of every field, to the bit (a -0.0 is not a 0.0 here)."""
+    return [np.asarray(getattr(s, f))[k].tobytes() for f in fw._FIELDS]
+
+
+@pytest.mark.parametrize("noisy", [False, True])
+def test_rows_dropped_from_a_large_replay_end_where_they_end_alone(monkeypatch, noisy):
+    """A replay of many rows drops those already at their time from its loop: each row still
+    ends bit for bit where it ends alone, odometry noise drawn from its own stream included."""
+    params = replace(AMIGO, odom_noise_v=0.02, odom_noise_w=0.01) if noisy else AMIGO
+    rng = np.random.default_rng(11)
+    n = 2 * fw.COMPACT_MIN_ROWS
+    poses = rng.uniform(-1, 1, (n, 3))
+    poses[::7, :2] = -0.0  # robots at their time from the start (below), on a coordinate of -0.0: it stays
+    s = FirmwareArrays.at_rest(poses, 0.0)
+    s = replace(s, v=rng.uniform(-0.5, 0.5, n), w=rng.uniform(-2, 2, n))
+    t_changes = np.sort(rng.uniform(0.0, 0.4, (n, 2)), axis=1)
+    t_changes[::3, 1] = np.inf
+    seqs = np.tile(np.arange(1, 3), (n, 1))
+    v, w = rng.uniform(-0.7, 0.7, (n, 2)), rng.uniform(-5, 5, (n, 2))
+    t_end = rng.uniform(0.0, 3.0, n)
+    t_end[::7] = 0.0  # at their time from the start
+    dropped = []
+    keep_final = fw._keep_final
+    monkeypatch.setattr(fw, "_keep_final", lambda done, into, *a: dropped.append(into) or keep_final(done, into, *a))
+
+    def streams(rows):
+        return [make_rng(5, int(k), ODOMETRY) for k in rows] if noisy else None
+
+    together = fw.integrate(params, s, t_changes, seqs, v, w, t_end, streams(range(n)))
+    assert len(dropped) > 2  # rows left the loop more than once (and the last ones at its end)
+    for k in range(n):
+        alone = fw.integrate(params, s.take([k]), t_changes[[k]], seqs[[k]], v[[k]], w[[k]], t_end[[k]], streams([k]))
+        assert _bits(together, k) == _bits(alone, 0), k
+
 def test_a_link_draws_the_same_sequence_in_any_group():
     params = [LinkParams(delay_ms=30, jitter_ms=20, loss=0.2, duplicate=0.3),
               LinkParams(delay_ms=10, jitter_ms=5, loss_model="gilbert_elliott", loss=0.1, r=0.3),

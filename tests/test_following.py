@@ -401,3 +401,36 @@ def test_a_controller_that_never_catches_up_before_the_startup_timeout_never_sta
                         r"its queue was 0\.[45] s behind at runtime\.startup_timeout_s = 3 s", outcome.fault.message)
     (_, fault), = sink.named("fault")
     assert fault["reason"] == "startup"
+
+
+def test_states_taken_together_are_taken_as_one_by_one():
+    """ControllerCore.on_states (an in-process transport's rows) leaves the controller as
+    on_state of each state in turn: stale and unknown robots counted and skipped, another
+    controller's robot marked foreign and one back to this controller cleared, the newest
+    poses, stamps and reflected commands written."""
+    config = load_config(REPO / "configs" / "lab.yaml")
+
+    def st(seq, x, ctl=VIRTUAL_CTL, cmd_seq=3):
+        return wire.State(seq, 0.1 * seq, x, -x, 0.5 * x, 0.1, 0.2, cmd_seq, False, ctl)
+
+    batches = [([1, 2, 3], [st(0, 1.0), st(0, 2.0, "other"), st(0, 3.0)]),
+               ([3, 2, 1, 9], [st(1, 3.5, cmd_seq=4), st(1, 2.5), st(0, 1.5), st(0, 9.0)]),  # 1: stale; 9: not ours
+               ([2, 2], [st(2, 2.7, "other"), st(3, 2.9)])]  # one robot twice: in turn
+    together, alone = (ControllerCore(config.control, None, VIRTUAL_CTL) for _ in range(2))
+    for t, (rids, states) in enumerate(batches):
+        taken = together.on_states(float(t), rids, states)
+        assert taken == [rid for rid, state in zip(rids, states) if alone.on_state(float(t), rid, b"", state)]
+    assert together.foreign().tolist() == alone.foreign().tolist() == [False, False, False]
+    assert together.poses().tolist() == alone.poses().tolist()
+    assert together.state_ages(5.0).tolist() == alone.state_ages(5.0).tolist() == [5.0, 3.0, 4.0]
+    assert together.command_lag().tolist() == alone.command_lag().tolist()
+    for rid in (1, 2, 3):
+        a, b = together.links[rid], alone.links[rid]
+        assert (a.state, a.states_received, a.states_stale) == (b.state, b.states_received, b.states_stale)
+    assert together.links[1].states_stale == 1
+    # another controller's robot, taken with others: foreign until its state names this controller
+    mixed = ControllerCore(config.control, None, VIRTUAL_CTL)
+    mixed.on_states(0.0, [1, 2, 3], [st(0, 1.0), st(0, 2.0, "other"), st(0, 3.0)])
+    assert mixed.foreign().tolist() == [False, True, False] and mixed.foreign_ctl == {2: "other"}
+    mixed.on_states(1.0, [2], [st(1, 2.0)])
+    assert mixed.foreign().tolist() == [False, False, False] and mixed.foreign_ctl == {}

@@ -138,6 +138,40 @@ class ControllerCore:
             self._fresh[k] = False  # its report and its uplink estimate changed
         return True
 
+    def on_states(self, t: float, robot_ids: list[int], states: list[wire.State]) -> list[int]:
+        """:meth:`on_state` of decoded states received together at ``t`` (an in-process
+        transport's rows), each robot once at most; returns the robots whose state was taken.
+        The checks run state by state, the arrays are written once for all of them."""
+        if self.estimators is not None or len(set(robot_ids)) < len(robot_ids):
+            return [rid for rid, st in zip(robot_ids, states) if self.on_state(t, rid, b"", st)]
+        links, index, mine = self.links, self.index, self.ctl
+        taken, rows, newest = [], [], []
+        for rid, state in zip(robot_ids, states):
+            link = links.get(rid)
+            if link is None:
+                continue
+            if link.state is not None and state.seq <= link.state.seq:
+                link.states_stale += 1
+                continue
+            link.state = state
+            link.states_received += 1
+            k = index[rid]
+            other = state.ctl
+            if other is not None and other != mine:
+                self._foreign[k] = True
+                self.foreign_ctl[rid] = other
+            elif self._foreign[k]:
+                self._foreign[k] = False
+                del self.foreign_ctl[rid]
+            taken.append(rid)
+            rows.append(k)
+            newest.append(state)
+        if rows:
+            self._poses[rows] = [(st.x, st.y, st.theta) for st in newest]
+            self._received_at[rows] = t
+            self._reflected[rows] = [st.cmd_seq for st in newest]
+        return taken
+
     def poses(self) -> np.ndarray:
         """(n, 3) newest reported poses, in config order (config pose where none yet)."""
         return self._poses.copy()

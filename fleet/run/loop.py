@@ -548,9 +548,7 @@ class ControlLoop:
             if tag == state:
                 self._on_state(item)
             elif tag == states:  # in process: decoded states of known robots (never rejected as malformed)
-                t, take = item.t, self._take_state
-                for rid, state_k in zip(item.message.robot_ids, item.message.states):
-                    take(t, rid, b"", state_k)
+                self._take_states(item.t, item.message)
 
     def _robot(self, key: str) -> int | None:
         """The robot of a state key (cached for the fleet's own keys; others parsed each time)."""
@@ -603,6 +601,17 @@ class ControlLoop:
                 self.confirm.on_state(t, self.core.index[rid], st.v, st.w, st.cmd_seq, st.stopped)
             return True
         return None if link.states_rejected == rejected else False
+
+    def _take_states(self, t: float, rows: wire.StateRows) -> None:
+        """:meth:`_take_state` of every state of ``rows``, received at ``t``, in one call to the
+        controller and one to the monitor."""
+        taken = self.core.on_states(t, rows.robot_ids, rows.states)
+        self.monitor.on_states(taken)
+        if self.confirm is not None:
+            links, index, confirm = self.core.links, self.core.index, self.confirm
+            for rid in taken:
+                st = links[rid].state
+                confirm.on_state(t, index[rid], st.v, st.w, st.cmd_seq, st.stopped)
 
     def _state_rejected(self, item: Received, rid: int) -> None:
         """Log why a state payload was rejected (the first :data:`MAX_REJECT_EVENTS`)."""

@@ -578,6 +578,12 @@ class FleetMonitor:
         if self.rejoining:
             self.rejoining.discard(rid)
 
+    def on_states(self, rids: list[int]) -> None:
+        """:meth:`on_state` of each robot of ``rids``."""
+        self.has_state.update(rids)
+        if self.rejoining:
+            self.rejoining.difference_update(rids)
+
     def on_alive(self, t: float, rid: int, running: bool) -> list[Event]:
         if rid not in self.wanted:
             return []

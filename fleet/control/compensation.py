@@ -85,7 +85,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -212,9 +212,10 @@ def compensation_overrides(raw: Mapping[str, Any]) -> dict[str, Any]:
 # ------------------------------------------------------------------ records
 
 
-@dataclass(frozen=True, slots=True)
-class SentCommand:
-    """A command as sent: seq, send time on the controller's clock [s], v [m/s], w [rad/s]."""
+class SentCommand(NamedTuple):
+    """A command as sent: seq, send time on the controller's clock [s], v [m/s], w [rad/s]
+    (a named tuple: the delay estimator looks two up for every report pair, and a frozen
+    dataclass took 0.7 us to make against 0.3)."""
 
     seq: int
     t: float
@@ -273,9 +274,9 @@ class CommandHistory:
         if seq < 0:
             return None
         slot = seq % self.keep
-        if self.seq[slot, k] != seq:
+        if self.seq.item(slot, k) != seq:
             return None
-        return SentCommand(int(seq), float(self.t[slot, k]), float(self.v[slot, k]), float(self.w[slot, k]))
+        return SentCommand(int(seq), self.t.item(slot, k), self.v.item(slot, k), self.w.item(slot, k))
 
     def pending(self, reflected: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The commands each robot has been sent after the one its report reflects, in seq order:
@@ -548,6 +549,10 @@ def _median_rows(ring: np.ndarray, written: np.ndarray, empty: float) -> np.ndar
     return np.where(count > 0, np.where(count % 2 == 1, a, (a + b) / 2.0), empty)
 
 
+#: the executing command of a report pair when it is not known (its v and w count as zero)
+_NOT_KNOWN = (0, 0.0, 0.0, 0.0)
+
+
 class _PairFit:
     """The delay samples of report pairs (p, s), fitted all at once (module docstring).
 
@@ -570,22 +575,22 @@ class _PairFit:
         self.est = est
         m = len(jobs)
         params = est.params
-        p_rows = np.array([[p.stamp, p.x, p.y, p.theta, p.v, p.w] for _, p, *_ in jobs], float)
-        exec_known = np.array([e is not None for _, _, _, e, *_ in jobs])
-        exec_v = np.array([e.v if e is not None else 0.0 for _, _, _, e, *_ in jobs])
-        exec_w = np.array([e.w if e is not None else 0.0 for _, _, _, e, *_ in jobs])
-        self.start = firmware_arrays_of(p_rows, np.array([p.cmd_seq for _, p, *_ in jobs], np.int64),
-                                        np.array([p.stopped for _, p, *_ in jobs]), exec_v, exec_w, exec_known, params)
-        self.p_stamp = p_rows[:, 0]
-        self.s_stamp = np.array([s.stamp for _, _, s, *_ in jobs], float)
-        self.last_t = np.array([c.t for *_, c, _, _ in jobs], float)
-        self.last_seq = np.array([c.seq for *_, c, _, _ in jobs], np.int64)
-        self.last_v = np.array([c.v for *_, c, _, _ in jobs], float)
-        self.last_w = np.array([c.w for *_, c, _, _ in jobs], float)
-        self.lo = np.array([j[5] for j in jobs], float)
-        self.hi = np.array([j[6] for j in jobs], float)
-        s_feat = np.array([[s.v, s.w, s.x, s.y, s.theta] for _, _, s, *_ in jobs], float)
-        self.target = self._features(s_feat[:, 0], s_feat[:, 1], s_feat[:, 2], s_feat[:, 3], s_feat[:, 4])
+        # the jobs' columns, each table in one conversion: a State's numbers are its first nine
+        # fields (seq, stamp, x, y, theta, v, w, cmd_seq, stopped), a SentCommand (seq, t, v, w)
+        _, prevs, states, executing, lasts, lo, hi = zip(*jobs)
+        p = np.array([st[:9] for st in prevs], float)
+        s = np.array([st[:7] for st in states], float)
+        exec_known = np.array([e is not None for e in executing])
+        e = np.array([c if c is not None else _NOT_KNOWN for c in executing], float)
+        c = np.array(lasts, float)
+        self.start = firmware_arrays_of(p[:, 1:7], p[:, 7].astype(np.int64), p[:, 8] != 0.0, e[:, 2], e[:, 3],
+                                        exec_known, params)
+        self.p_stamp = p[:, 1].copy()
+        self.s_stamp = s[:, 1].copy()
+        self.last_t, self.last_seq = c[:, 1].copy(), c[:, 0].astype(np.int64)
+        self.last_v, self.last_w = c[:, 2].copy(), c[:, 3].copy()
+        self.lo, self.hi = np.array(lo, float), np.array(hi, float)
+        self.target = self._features(s[:, 5], s[:, 6], s[:, 2], s[:, 3], s[:, 4])
         self.m = m
 
     def _features(self, v, w, x, y, th) -> np.ndarray:

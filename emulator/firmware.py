@@ -391,11 +391,14 @@ def _ramp_all(v: np.ndarray, target: np.ndarray, acc, dec):
     d = target - v
     flip = v * target < 0.0
     grow = np.abs(target) > np.abs(v)
-    rate = np.where(grow & ~flip, acc, dec)
-    a = np.copysign(rate, d)
-    dur = np.abs(np.where(flip, v, d)) / rate
+    rate = np.where(grow > flip, acc, dec)  # grow and no sign change (booleans: True > False)
     same = d == 0.0
-    return np.where(same, 0.0, a), np.where(same, _INF, dur), np.where(flip, 0.0, target)
+    a = np.copysign(rate, d)
+    a[same] = 0.0
+    dur = np.abs(np.where(flip, v, d))
+    dur /= rate
+    dur[same] = _INF
+    return a, dur, np.where(flip, 0.0, target)
 
 
 def _settle(vw: np.ndarray, target: np.ndarray, t0: np.ndarray, acc, dec):

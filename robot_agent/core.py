@@ -556,15 +556,15 @@ class AgentCore:
                 counts[name][rows[hit]] += 1
         if np.count_nonzero(executed):
             self._set_deadlines(rows[executed], td + self.params.watchdog_s)
-        events, pending = self._events, self._pending
+        events, pending, executed_code = self._events, self._pending, fw.EXECUTED
         for k, cmd, c in zip(rows_list, cmds, code.tolist()):
             seq_k = cmd.seq
-            ev = events[k]
-            ev.append(("delivered", td, seq_k, None))
-            if c == fw.EXECUTED:
-                ev.append(("executed", td, seq_k, None))
+            if c == executed_code:
+                events[k].extend((("delivered", td, seq_k, None), ("executed", td, seq_k, None)))
                 pending[k].append((td, seq_k, cmd.v, cmd.w))
-            elif c == _FOREIGN:
+                continue
+            events[k].append(("delivered", td, seq_k, None))
+            if c == _FOREIGN:
                 self._note(k, "foreign", td, seq_k, ctl=cmd.ctl)
             else:
                 self._note(k, _VERDICTS[c], td, seq_k)

@@ -144,7 +144,7 @@ class ControllerCore:
         The checks run state by state, the arrays are written once for all of them."""
         if self.estimators is not None or len(set(robot_ids)) < len(robot_ids):
             return [rid for rid, st in zip(robot_ids, states) if self.on_state(t, rid, b"", st)]
-        links, index, mine = self.links, self.index, self.ctl
+        links, index, mine, foreign = self.links, self.index, self.ctl, self.foreign_ctl
         taken, rows, newest = [], [], []
         for rid, state in zip(robot_ids, states):
             link = links.get(rid)
@@ -160,9 +160,9 @@ class ControllerCore:
             if other is not None and other != mine:
                 self._foreign[k] = True
                 self.foreign_ctl[rid] = other
-            elif self._foreign[k]:
+            elif rid in foreign:  # (foreign_ctl holds the robots marked in _foreign)
                 self._foreign[k] = False
-                del self.foreign_ctl[rid]
+                del foreign[rid]
             taken.append(rid)
             rows.append(k)
             newest.append(state)

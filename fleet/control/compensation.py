@@ -472,6 +472,8 @@ class DelayEstimators:
             return
         if state.cmd_seq != prev.cmd_seq + 1 or state.stamp - prev.stamp > 1.0:
             return  # only windows with one new command: with jitter, two are not separable
+        if state.stamp - self._last_pair[k] < self._min_gap:
+            return  # this robot had its share of the fleet's fits lately (a large fleet only)
         last = history.lookup(k, state.cmd_seq)
         if last is None:
             return
@@ -479,8 +481,6 @@ class DelayEstimators:
         lo, hi = prev.stamp - last.t, state.stamp - last.t
         if not hi > lo:
             return
-        if state.stamp - self._last_pair[k] < self._min_gap:
-            return  # this robot had its share of the fleet's fits lately (a large fleet only)
         self._last_pair[k] = state.stamp
         self._jobs.append((k, prev, state, executing, last, lo, hi))
 

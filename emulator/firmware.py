@@ -520,9 +520,8 @@ def _segments(th, v0, av, w0, aw, dt):
         dy = np.where(line, d * np.sin(th), dy)
     curve = ~constant & ~still & length
     at = np.flatnonzero(curve)
-    rest = (v0 == 0.0) & (av == 0.0)  # a turn on the spot
     if at.size:
-        rest_at = rest.ravel()[at]
+        rest_at = ((v0 == 0.0) & (av == 0.0)).ravel()[at]  # a turn on the spot: no displacement
         if np.count_nonzero(rest_at):
             dx.ravel()[at[rest_at]] = 0.0
             dy.ravel()[at[rest_at]] = 0.0
@@ -560,9 +559,9 @@ def advance_all(params: FirmwareParams, s: FirmwareArrays, t: Any, rngs=None, ch
 
     Segments of constant acceleration end at ramp ends, at zero crossings of a speed, at the
     watchdog deadline (``last_cmd_t + watchdog_s``, inclusive: the robot stops there and stays
-    stopped), at the landing of each command in ``changes`` and at ``t``. Every row takes part
-    in every step (a row already at its ``t`` moves by a zero-length segment), so no row's
-    arithmetic depends on the others. ``rngs`` (one generator per row) is required when the model
+    stopped), at the landing of each command in ``changes`` and at ``t``. A row already at its
+    ``t`` moves by nothing (a zero-length step, or none once a large array drops it), so no
+    row's arithmetic depends on the others. ``rngs`` (one generator per row) is required when the model
     has odometry noise; only the odometric pose is perturbed, the true pose never.
 
     ``changes``: optional ``(times, seqs, v, w)``, each (n, k): the commands row j executes on
@@ -729,7 +728,7 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
         return FirmwareArrays(target_t.copy(), x, y, th, ox, oy, oth, vw[0].copy(), vw[1].copy(), target[0].copy(),
                               target[1].copy(), last_cmd_t, cmd_seq, wd, stopped, s.estopped)
     _keep_final(done, idx, slice(None), th, oth, vw, target, last_cmd_t, cmd_seq, wd, stopped)
-    return FirmwareArrays(np.broadcast_to(target_full, (n,)).copy(), x, y, done["theta"], ox, oy, done["otheta"],
+    return FirmwareArrays(target_full.copy(), x, y, done["theta"], ox, oy, done["otheta"],
                           done["v"], done["w"], done["target_v"], done["target_w"], done["last_cmd_t"],
                           done["cmd_seq"], done["watchdog_stops"], done["stopped"], s.estopped)
 

@@ -376,7 +376,12 @@ class RigidityGram:
         vals = self._signs * np.einsum("kc,kc->k", p[self._rows], p[self._cols])
         gram = sparse.csc_matrix((vals, self._indices, self._indptr), shape=(self.n_edges, self.n_edges))
         try:
-            w = sparse_linalg.eigsh(gram, k=1, sigma=0.0, which="LM", v0=self._v0, ncv=ARPACK_NCV,
+            # shift-invert at 0 through the factorisation eigsh would make itself (splu of the
+            # matrix, default options: the same numbers), without its wrapper's per-solve copies
+            # (an eighth of a solve)
+            lu = sparse_linalg.splu(gram)
+            inverse = sparse_linalg.LinearOperator(gram.shape, matvec=lu.solve, dtype=float)
+            w = sparse_linalg.eigsh(gram, k=1, sigma=0.0, which="LM", v0=self._v0, ncv=ARPACK_NCV, OPinv=inverse,
                                     return_eigenvectors=False)
             return float(w[0])
         except (RuntimeError, sparse_linalg.ArpackError):  # singular (exactly flat) or no convergence

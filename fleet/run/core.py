@@ -114,22 +114,12 @@ class ControllerCore:
             except WireError:
                 link.states_rejected += 1
                 return False
-        if link.state is not None and state.seq <= link.state.seq:
-            link.states_stale += 1
+        k = self._accept(link, robot_id, state)
+        if k is None:
             return False
-        link.state = state
-        k = self.index[robot_id]
         self._poses[k] = (state.x, state.y, state.theta)
         self._received_at[k] = t
         self._reflected[k] = state.cmd_seq
-        other = state.ctl
-        if other is not None and other != self.ctl:
-            self._foreign[k] = True
-            self.foreign_ctl[robot_id] = other
-        elif self._foreign[k]:
-            self._foreign[k] = False
-            del self.foreign_ctl[robot_id]
-        link.states_received += 1
         if self.estimators is not None:
             self._reports[k] = (state.stamp, state.x, state.y, state.theta, state.v, state.w)
             self._stopped[k] = state.stopped
@@ -144,25 +134,15 @@ class ControllerCore:
         The checks run state by state, the arrays are written once for all of them."""
         if self.estimators is not None or len(set(robot_ids)) < len(robot_ids):
             return [rid for rid, st in zip(robot_ids, states) if self.on_state(t, rid, b"", st)]
-        links, index, mine, foreign = self.links, self.index, self.ctl, self.foreign_ctl
+        links, accept = self.links, self._accept
         taken, rows, newest = [], [], []
         for rid, state in zip(robot_ids, states):
             link = links.get(rid)
             if link is None:
                 continue
-            if link.state is not None and state.seq <= link.state.seq:
-                link.states_stale += 1
+            k = accept(link, rid, state)
+            if k is None:
                 continue
-            link.state = state
-            link.states_received += 1
-            k = index[rid]
-            other = state.ctl
-            if other is not None and other != mine:
-                self._foreign[k] = True
-                self.foreign_ctl[rid] = other
-            elif rid in foreign:  # (foreign_ctl holds the robots marked in _foreign)
-                self._foreign[k] = False
-                del foreign[rid]
             taken.append(rid)
             rows.append(k)
             newest.append(state)
@@ -171,6 +151,25 @@ class ControllerCore:
             self._received_at[rows] = t
             self._reflected[rows] = [st.cmd_seq for st in newest]
         return taken
+
+    def _accept(self, link: RobotLink, robot_id: int, state: wire.State) -> int | None:
+        """A decoded state on its robot's link: stale (not newer than the newest: counted), None;
+        else taken as the newest, the robot marked foreign while it names another controller,
+        and its index returned (the caller writes its arrays)."""
+        if link.state is not None and state.seq <= link.state.seq:
+            link.states_stale += 1
+            return None
+        link.state = state
+        link.states_received += 1
+        k = self.index[robot_id]
+        other = state.ctl
+        if other is not None and other != self.ctl:
+            self._foreign[k] = True
+            self.foreign_ctl[robot_id] = other
+        elif robot_id in self.foreign_ctl:  # (foreign_ctl holds exactly the robots marked in _foreign)
+            self._foreign[k] = False
+            del self.foreign_ctl[robot_id]
+        return k
 
     def poses(self) -> np.ndarray:
         """(n, 3) newest reported poses, in config order (config pose where none yet)."""

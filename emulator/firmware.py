@@ -554,6 +554,11 @@ def _running_sum(start: np.ndarray, steps: np.ndarray) -> np.ndarray:
     return np.add.accumulate(np.concatenate((start[None], steps)), axis=0)[-1]
 
 
+#: Rows from which :func:`advance_all` drops the rows already at their time from its loop (below
+#: it, numpy's per-call overhead is most of a step's cost, and dropping rows costs calls)
+COMPACT_MIN_ROWS = 128
+
+
 def advance_all(params: FirmwareParams, s: FirmwareArrays, t: Any, rngs=None, changes=None) -> FirmwareArrays:
     """Integrate every robot from its ``s.t`` to ``t`` [s] (a scalar or one time per robot).
 
@@ -731,11 +736,6 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
     return FirmwareArrays(target_full.copy(), x, y, done["theta"], ox, oy, done["otheta"],
                           done["v"], done["w"], done["target_v"], done["target_w"], done["last_cmd_t"],
                           done["cmd_seq"], done["watchdog_stops"], done["stopped"], s.estopped)
-
-
-#: Rows from which :func:`advance_all` drops the rows already at their time from its loop (below
-#: it, numpy's per-call overhead is most of a step's cost, and dropping rows costs calls)
-COMPACT_MIN_ROWS = 128
 
 
 def _keep_final(done: dict[str, np.ndarray], into, rows, th, oth, vw, target, last_cmd_t, cmd_seq, wd,

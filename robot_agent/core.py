@@ -77,6 +77,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections.abc import Sequence
+from itertools import repeat
 from typing import Any
 
 import numpy as np
@@ -303,20 +304,23 @@ class AgentCore:
         together = (len(rows) > 1 and not np.count_nonzero(first != first[0]) and first[0] != _INF
                     and not np.count_nonzero(second != _INF))
         lost = []
-        for k, cmd, ts, a, b in zip(rows, cmds, sent.tolist(), first.tolist(), second.tolist()):
-            events = all_events[k]
-            if a == _INF:
-                lost.append(k)
-                events.append(("dropped", ts, cmd.seq, None))
-                continue
-            for arrival in (a, b) if b != _INF else (a,):
-                events.append(("delayed", ts, cmd.seq, arrival - ts))
-                if not together:
+        if together:  # (a perfect link) the loop below, without its tests
+            arrival = float(first[0])
+            for k, cmd, ts in zip(rows, cmds, sent.tolist()):
+                all_events[k].append(("delayed", ts, cmd.seq, arrival - ts))
+            push(deliveries, (arrival, order, _MANY, (rows, cmds)))
+            order += 1
+        else:
+            for k, cmd, ts, a, b in zip(rows, cmds, sent.tolist(), first.tolist(), second.tolist()):
+                events = all_events[k]
+                if a == _INF:
+                    lost.append(k)
+                    events.append(("dropped", ts, cmd.seq, None))
+                    continue
+                for arrival in (a, b) if b != _INF else (a,):
+                    events.append(("delayed", ts, cmd.seq, arrival - ts))
                     push(deliveries, (arrival, order, k, cmd))
                     order += 1
-        if together:
-            push(deliveries, (float(first[0]), order, _MANY, (rows, cmds)))
-            order += 1
         self._order = order
         if lost:
             np.add.at(counts["dropped"], lost, 1)
@@ -657,7 +661,7 @@ class AgentCore:
         counts["reports_sent"][rows] += 1
         seqs = self._state_seq[rows].tolist()
         self._state_seq[rows] += 1
-        first_a, second_a = first, second = self.uplink.transmit_all(rows, tr)
+        first, second = self.uplink.transmit_all(rows, tr)
         stopped = (s.stopped | s.estopped).tolist()
         ox, oy, oth = s.ox.tolist(), s.oy.tolist(), wrap_angle(s.otheta).tolist()
         v, w, cmd_seq = s.v.tolist(), s.w.tolist(), s.cmd_seq.tolist()
@@ -667,7 +671,6 @@ class AgentCore:
         # paused or ended its run: the log must get the fate of its last commands now)
         link_due = ((self._link_due[rows] <= tr) | (received == self._received_at_report[rows])).tolist()
         self._received_at_report[rows] = received
-        first, second = first.tolist(), second.tolist()
         notable, all_events, robot_ids = self._notable, self._events, self.robot_ids
         publications, push, order, out = self._publications, heapq.heappush, self._order, self._outbox.append
         row_list, keys = rows.tolist(), self._truth_keys
@@ -677,35 +680,41 @@ class AgentCore:
         state_of, link_kind, link_rows, extras = wire.State, wire.LINK, wire.LinkRows, self._extras
         dropped, batched = [], []  # rows whose report the uplink lost; rows whose batch went out
         # every report published at one instant, one copy each: one queue entry (see on_commands)
-        together = (len(row_list) > 1 and not np.count_nonzero(first_a != first_a[0]) and first_a[0] != _INF
-                    and not np.count_nonzero(second_a != _INF))
-        states: list[wire.State] = []
-        for k, seq, a, b, sx, sy, sth, sv, sw, cs, stop, ctl, due in zip(
-                row_list, seqs, first, second, ox, oy, oth, v, w, cmd_seq, stopped, ctls, link_due):
-            state = state_of(seq, tr, sx, sy, sth, sv, sw, cs, stop, ctl)
-            events = all_events[k]
-            if a == _INF and b == _INF:
-                dropped.append(k)
-                events.append(("state_dropped", tr, seq, None))
-            else:
-                for arrival in (a, b):
-                    if arrival != _INF:
-                        events.append(("state_delayed", tr, seq, arrival - tr))
-                        if together:
-                            states.append(state)
-                        else:
+        together = (len(row_list) > 1 and not np.count_nonzero(first != first[0]) and first[0] != _INF
+                    and not np.count_nonzero(second != _INF))
+        if together:  # (a perfect link) what the loop below does, a column at a time
+            arrival = float(first[0])
+            delay = arrival - tr
+            states = list(map(state_of, seqs, repeat(tr), ox, oy, oth, v, w, cmd_seq, stopped, ctls))
+            for k, seq in zip(row_list, seqs):
+                all_events[k].append(("state_delayed", tr, seq, delay))
+            push(publications, (arrival, order, _MANY, (row_list, states)))
+            order += 1
+            due_rows = [k for k, due in zip(row_list, link_due) if due or notable[k]]
+        else:
+            due_rows = []
+            for k, seq, a, b, sx, sy, sth, sv, sw, cs, stop, ctl, due in zip(
+                    row_list, seqs, first.tolist(), second.tolist(), ox, oy, oth, v, w, cmd_seq, stopped, ctls, link_due):
+                state = state_of(seq, tr, sx, sy, sth, sv, sw, cs, stop, ctl)
+                events = all_events[k]
+                if a == _INF and b == _INF:
+                    dropped.append(k)
+                    events.append(("state_dropped", tr, seq, None))
+                else:
+                    for arrival in (a, b):
+                        if arrival != _INF:
+                            events.append(("state_delayed", tr, seq, arrival - tr))
                             push(publications, (arrival, order, k, state))
                             order += 1
-            if due or notable[k]:
-                rid = robot_ids[k]
-                out((rid, link_kind, None, link_rows(rid, tr, events, extras[k])))
-                all_events[k] = []
-                extras[k] = None
-                notable[k] = False
-                batched.append(k)
-        if together:
-            push(publications, (float(first_a[0]), order, _MANY, (row_list, states)))
-            order += 1
+                if due or notable[k]:
+                    due_rows.append(k)
+        for k in due_rows:  # each robot's link batch after its truth, in row order (as one by one)
+            rid = robot_ids[k]
+            out((rid, link_kind, None, link_rows(rid, tr, all_events[k], extras[k])))
+            all_events[k] = []
+            extras[k] = None
+            notable[k] = False
+            batched.append(k)
         self._order = order
         if dropped:
             counts["reports_dropped"][dropped] += 1

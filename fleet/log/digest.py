@@ -162,8 +162,7 @@ class RunDigest:
                     rows = item.message
                     self.on_truths(rows.robot_ids, np.full(len(rows), rows.stamp), rows.x, rows.y, rows.theta)
                 elif item.tag == state_rows:
-                    for rid, st in zip(item.message.robot_ids, item.message.states):
-                        on_state(rid, st.stamp)
+                    self.on_states(item.message.robot_ids, [st.stamp for st in item.message.states])
                 continue
             rid, leaf = where
             message = item.message
@@ -205,6 +204,16 @@ class RunDigest:
             self._pending_stamps.append(stamp)
         else:
             self.undecodable += 1
+
+    def on_states(self, robot_ids: Sequence[int], stamps: list[float]) -> None:
+        """:meth:`on_state` of each, in order (a fleet's reports of one instant)."""
+        rows = list(map(self._index.get, robot_ids))
+        if None in rows or any(stamp != stamp for stamp in stamps):  # someone else's robot, or no stamp
+            for rid, stamp in zip(robot_ids, stamps):
+                self.on_state(rid, stamp)
+            return
+        self._pending_rows.extend(rows)
+        self._pending_stamps.extend(stamps)
 
     def on_truths(self, robot_ids: Sequence[int], stamps: Sequence[float], xs: Sequence[float],
                   ys: Sequence[float], thetas: Sequence[float]) -> None:

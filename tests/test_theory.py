@@ -134,6 +134,7 @@ def test_gram_eigenvalue_is_that_of_the_rigidity_matrix(config_name):
     edges = config.formation.edges
     gram = RigidityGram(config.n, edges)
     assert gram.dense == (config_name != "grid100.yaml")
+    assert gram.dense or (gram.banded and gram.bandwidth == 26)
     rng = np.random.default_rng(4)
     base = config.initial_poses()[:, :2]
     positions = base[None] + rng.normal(scale=0.05, size=(3, config.n, 2))
@@ -245,16 +246,22 @@ def test_large_formations_evaluate_rigidity_on_a_time_lattice_whatever_the_block
 
 
 
-def test_gram_eigenvalue_of_a_300_robot_grid_is_the_dense_one():
+@pytest.mark.parametrize("banded", [True, False])
+def test_gram_eigenvalue_of_a_300_robot_grid_is_the_dense_one(banded, monkeypatch):
     """The sparse solve with few Lanczos vectors (ARPACK_NCV) on a larger, softer formation
-    (597 edges, lambda_min around 4e-5) against eigvalsh(R R^T)."""
+    (597 edges, lambda_min around 4e-5) against eigvalsh(R R^T): through the band Cholesky
+    factor (its 57 off-diagonals) and, for a band wider than BANDED_MAX_BANDWIDTH, SuperLU."""
+    from fleet.control import rigidity
     from fleet.control.generate import triangulated_grid
 
+    if not banded:
+        monkeypatch.setattr(rigidity, "BANDED_MAX_BANDWIDTH", 10)
     shape = triangulated_grid(300, 1.5)
     positions = np.asarray(shape.positions, float)
     edges = np.asarray(shape.edges)
     gram = RigidityGram(len(positions), edges)
     assert not gram.dense
+    assert gram.banded == banded and gram.bandwidth == 57
     rng = np.random.default_rng(11)
     configs = positions[None] + rng.normal(scale=0.05, size=(3, *positions.shape))
     got = gram.min_eigenvalue(configs)

@@ -285,6 +285,12 @@ DENSE_EIG_MAX_EDGES = 64
 #: less time (1.96 against 2.90 ms at 197 edges, 13.3 against 19.3 ms at 1997) to the same
 #: eigenvalue (within 1e-14 of the dense solve's at 197 edges)
 ARPACK_NCV = 6
+#: A sparse formation whose R R^T, its edges renumbered by reverse Cuthill-McKee, has at most this
+#: many off-diagonals gets a band Cholesky factorisation, a wider one SuperLU's sparse LU (whose
+#: fill-reducing order wins once the band fills up). Band against LU per eigenvalue on this
+#: machine: grid100 (26 off-diagonals) 0.41 against 1.12 ms, a 300-robot grid (57) 0.89 against
+#: 2.70, a 1,000-robot grid (99) 3.5 against 8.7.
+BANDED_MAX_BANDWIDTH = 128
 
 
 class RigidityGram:
@@ -320,6 +326,7 @@ class RigidityGram:
             # fell inside the first ticks of a run and made them late
             import scipy.sparse as sparse
             import scipy.sparse.linalg  # noqa: F401
+            from scipy.sparse.csgraph import reverse_cuthill_mckee
 
             rows = np.repeat(np.arange(n_edges), 2)
             incidence = sparse.csr_matrix((np.tile([1.0, -1.0], n_edges), (rows, self.edges.reshape(-1))),
@@ -333,6 +340,20 @@ class RigidityGram:
             order = csc.data.astype(np.int64) - 1
             self._rows, self._cols, self._signs = signs.row[order], signs.col[order], signs.data[order]
             self._indices, self._indptr = csc.indices.copy(), csc.indptr.copy()
+            # the edges renumbered by reverse Cuthill-McKee (fixed with the graph) put R R^T in a
+            # band: 26 off-diagonals at grid100 (38 in the configuration's order), which LAPACK's
+            # band Cholesky factorises and solves with in a third of SuperLU's time (the
+            # eigenvalues are the matrix's in any numbering; ARPACK's start, all ones, is too)
+            rank = np.empty(n_edges, np.int64)
+            rank[reverse_cuthill_mckee(signs.tocsr(), symmetric_mode=True)] = np.arange(n_edges)
+            upper = rank[signs.row] <= rank[signs.col]
+            at_row, at_col = rank[signs.row[upper]], rank[signs.col[upper]]
+            self.bandwidth = int(np.max(at_col - at_row))
+            self.banded = self.bandwidth <= BANDED_MAX_BANDWIDTH
+            if self.banded:  # LAPACK's upper band storage: A[i, j] (i <= j) at ab[bandwidth + i - j, j]
+                self._band_rows, self._band_cols = signs.row[upper], signs.col[upper]
+                self._band_signs = signs.data[upper]
+                self._band_at = (self.bandwidth + at_row - at_col) * n_edges + at_col
         self._v0 = np.ones(n_edges)  # ARPACK's start vector: fixed, so a result never depends on call history
 
     def edge_vectors(self, positions: np.ndarray) -> np.ndarray:
@@ -370,6 +391,8 @@ class RigidityGram:
         return out
 
     def _sparse_min(self, p: np.ndarray) -> float:
+        if self.banded:
+            return self._banded_min(p)
         import scipy.sparse as sparse
         import scipy.sparse.linalg as sparse_linalg
 
@@ -386,6 +409,32 @@ class RigidityGram:
             return float(w[0])
         except (RuntimeError, sparse_linalg.ArpackError):  # singular (exactly flat) or no convergence
             return float(np.linalg.eigvalsh(gram.toarray())[0])
+
+    def _banded_min(self, p: np.ndarray) -> float:
+        """:meth:`_sparse_min` through the band Cholesky factor of R R^T in the RCM numbering."""
+        import scipy.sparse.linalg as sparse_linalg
+        from scipy.linalg import lapack
+
+        size, b = self.n_edges, self.bandwidth
+        vals = self._band_signs * np.einsum("kc,kc->k", p[self._band_rows], p[self._band_cols])
+        band = np.zeros((b + 1, size))
+        band.flat[self._band_at] = vals
+        factor, info = lapack.dpbtrf(band)
+        if info == 0:  # positive definite: shift-invert at 0 through the factor's solves
+            def solve(x: np.ndarray) -> np.ndarray:
+                return lapack.dpbtrs(factor, x)[0]
+
+            inverse = sparse_linalg.LinearOperator((size, size), matvec=solve, dtype=float)
+            try:  # (in shift-invert mode ARPACK reads only the shape and type of its matrix argument)
+                w = sparse_linalg.eigsh(inverse, k=1, sigma=0.0, which="LM", v0=self._v0, ncv=ARPACK_NCV,
+                                        OPinv=inverse, return_eigenvectors=False)
+                return float(w[0])
+            except sparse_linalg.ArpackError:
+                pass
+        # not positive definite (flat, or rounding at the edge of it) or no convergence: dense
+        gram = np.zeros((size, size))
+        np.add.at(gram, (self._rows, self._cols), self._signs * np.einsum("kc,kc->k", p[self._rows], p[self._cols]))
+        return float(np.linalg.eigvalsh(gram)[0])
 
 
 @dataclass(frozen=True)

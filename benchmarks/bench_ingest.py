@@ -70,7 +70,7 @@ class _Transport:
     def __init__(self) -> None:
         self.samples = LocalQueue()
 
-    def put_command(self, *a) -> None:
+    def put_commands(self, *a) -> None:
         pass
 
     def put_estop(self, *a) -> None:

@@ -81,8 +81,12 @@ class Transport(Protocol):
 
     samples: SampleQueue
 
-    def put_command(self, robot_id: int, payload: bytes, command: wire.Command) -> None:
-        """Send one encoded command to a robot (``command``: the same, decoded)."""
+    def put_commands(self, commands: list[tuple[int, bytes, wire.Command]], sent: list, now: Callable[[], float]
+                     ) -> None:
+        """Send each encoded command ``(robot_id, payload, command)`` (``command``: the same,
+        decoded) to its robot, in order, appending ``(robot_id, payload, sent_at, command)`` to
+        ``sent`` as each goes (``sent_at = now()`` just before it: a put that raises leaves the
+        commands sent before it recorded)."""
         ...
 
     def put_estop(self, payload: bytes) -> None:
@@ -414,7 +418,7 @@ class ControlLoop:
             self.pump_until(sched.end_time)
 
     def _tick(self, now: float, k: int, lateness: float) -> None:
-        clock, core, transport, sink = self.clock, self.core, self.transport, self.sink
+        clock, core, sink = self.clock, self.core, self.sink
         c0 = time.perf_counter()
         out = core.control(now, self.monitor.edge_weights(now, self._edge_margin),  # the law at the tick time ...
                            scheduled=self.schedule.time_of(k))
@@ -429,17 +433,7 @@ class ControlLoop:
         stamp = clock.now()  # ... the commands stamped when they are sent
         messages = core.encode(stamp, out)
         compute_s = time.perf_counter() - c0
-        published = self.published
-        sent = []
-        try:
-            for rid, payload, cmd in messages:  # publish every command first ...
-                sent_at = clock.now()
-                transport.put_command(rid, payload, cmd)
-                published[rid] += 1
-                sent.append((rid, payload, sent_at, cmd))
-            transport.end_burst()
-        finally:  # ... then record them, also those sent before a put that failed
-            sink.commands(stamp, sent)
+        self._publish(stamp, messages)
         self.ticks += 1
         record = self._record(now, k, lateness, compute_s, out, bounds)
         self._edge_margin = record.edge_margin
@@ -646,19 +640,22 @@ class ControlLoop:
 
     def send_stop(self, now: float) -> np.ndarray:
         """Zero commands to every robot, stamped ``now``; returns their seqs (n,), config order."""
-        transport, published = self.transport, self.published
-        sent = []
         commands = self.core.stop_commands(now)
-        try:
-            for rid, payload, cmd in commands:
-                sent_at = self.clock.now()
-                transport.put_command(rid, payload, cmd)
-                published[rid] += 1
-                sent.append((rid, payload, sent_at, cmd))
-            transport.end_burst()
-        finally:
-            self.sink.commands(now, sent)
+        self._publish(now, commands)
         return np.array([cmd.seq for _, _, cmd in commands], np.int64)
+
+    def _publish(self, stamp: float, commands: list[tuple[int, bytes, wire.Command]]) -> None:
+        """Publish every command of a burst first, then record them (stamped ``stamp``), also
+        those sent before a put that failed."""
+        sent: list[tuple[int, bytes, float, wire.Command]] = []
+        try:
+            self.transport.put_commands(commands, sent, self.clock.now)
+            self.transport.end_burst()
+        finally:
+            published = self.published
+            for rid, *_ in sent:
+                published[rid] += 1
+            self.sink.commands(stamp, sent)
 
     def send_estop(self, now: float, reason: str) -> None:
         self.estop_sent = True

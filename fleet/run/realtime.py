@@ -215,8 +215,12 @@ class ZenohTransport:
         self._publishers = fs.publishers
         self._estop = fs.estop_publisher
 
-    def put_command(self, robot_id: int, payload: bytes, command=None) -> None:
-        self._publishers[robot_id].put(payload)
+    def put_commands(self, commands, sent: list, now) -> None:
+        publishers, record = self._publishers, sent.append
+        for robot_id, payload, command in commands:
+            sent_at = now()
+            publishers[robot_id].put(payload)
+            record((robot_id, payload, sent_at, command))
 
     def put_estop(self, payload: bytes) -> None:
         self._estop.put(payload)

@@ -99,8 +99,10 @@ class SimFleet:
 
     # ------------------------------------------------------------------ the transport
 
-    def put_command(self, robot_id: int, payload: bytes, command=None) -> None:
-        self._burst.append((robot_id, payload, command))
+    def put_commands(self, commands, sent: list, now) -> None:
+        t = now()  # (nothing here moves the virtual clock)
+        self._burst.extend(commands)
+        sent.extend([(robot_id, payload, t, command) for robot_id, payload, command in commands])
 
     def put_estop(self, payload: bytes) -> None:
         self.agents.on_estop(self.clock.now())

@@ -154,6 +154,12 @@ class FirmwareParams:
         accels = (self.accel_v, self.decel_v, self.accel_w, self.decel_w)
         object.__setattr__(self, "_instant", not all(math.isfinite(a) for a in accels))
         object.__setattr__(self, "_noisy", self.odom_noise_v > 0 or self.odom_noise_w > 0)
+        # the (v, w) columns advance_all broadcasts against its stacked rows, read-only
+        for name, pair in (("_acc", (self.accel_v, self.accel_w)), ("_dec", (self.decel_v, self.decel_w)),
+                           ("_limit", (self.v_max, self.w_max))):
+            column = np.array([[pair[0]], [pair[1]]], float)
+            column.flags.writeable = False
+            object.__setattr__(self, name, column)
 
     @property
     def limited(self) -> bool:
@@ -427,19 +433,18 @@ def _gl_segment(th, v0, av, w0, aw, dt):
     element on its own number of panels (at most :data:`PANEL_DTHETA` rad of turn each); the
     terms are summed in node order, panel after panel."""
     th, v0, av, w0, aw, dt = np.broadcast_arrays(*(np.asarray(x, float) for x in (th, v0, av, w0, aw, dt)))
-    return _gl_kernel(th, v0, av, w0, aw, dt)
+    gx, gy = _gl_kernel(*(np.ravel(a) for a in (th, v0, av, w0, aw, dt)))
+    return gx.reshape(th.shape), gy.reshape(th.shape)
 
 
 def _gl_kernel(th, v0, av, w0, aw, dt):
-    """:func:`_gl_segment` for arrays of one shape.
+    """:func:`_gl_segment` for 1-D arrays of one length.
 
     Panel k is computed only for the elements that have more than k panels: an element past
     its own panels would add exact zeros, so each sum is the same, and a search whose one
     segment turns a long way costs that segment's panels, not that many over every row. The
     nodes run along the first axis, so each node's terms are one contiguous row and the sums
     are one vector addition per node, in node order (as one robot sums them, left to right)."""
-    shape = th.shape
-    th, v0, av, w0, aw, dt = (np.ravel(a) for a in (th, v0, av, w0, aw, dt))
     span = np.abs(w0) * dt + 0.5 * np.abs(aw) * dt * dt
     panels = (span / PANEL_DTHETA).astype(np.int64) + 1
     h = dt / panels
@@ -452,7 +457,7 @@ def _gl_kernel(th, v0, av, w0, aw, dt):
             if rows is None or np.count_nonzero(more) < rows.size:
                 rows = np.flatnonzero(more)
                 hc, v0c, avc, w0c, awc, thc = (a[rows] for a in (h, v0, av, w0, aw, th))
-        s = k * hc + _GL_U_COL * hc  # (nodes, elements)
+        s = _GL_U_COL * hc if k == 0 else k * hc + _GL_U_COL * hc  # (nodes, elements); 0.0 + x is x, x > 0
         vv = _GL_W_COL * (v0c + avc * s)
         tt = thc + (w0c + 0.5 * awc * s) * s
         cx, cy = vv * np.cos(tt), vv * np.sin(tt)
@@ -464,7 +469,7 @@ def _gl_kernel(th, v0, av, w0, aw, dt):
             sum_x, sum_y = px, py
         else:
             sum_x[rows], sum_y[rows] = px, py
-    return (sum_x * h).reshape(shape), (sum_y * h).reshape(shape)
+    return sum_x * h, sum_y * h
 
 
 def _segment(th, v0, av, w0, aw, dt):
@@ -617,9 +622,7 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
     # fifth of its time; the stacks were an eighth of a 100-robot integration)
     vw = np.array((s.v, s.w), float)
     target = np.array((s.target_v, s.target_w), float)
-    acc = np.array([[params.accel_v], [params.accel_w]])
-    dec = np.array([[params.decel_v], [params.decel_w]])
-    limit = np.array([[params.v_max], [params.w_max]])
+    acc, dec, limit = params._acc, params._dec, params._limit
     stopped, wd, cmd_seq, last_cmd_t = s.stopped, s.watchdog_stops, s.cmd_seq, s.last_cmd_t
     deadline = np.where(stopped | s.estopped, _INF, last_cmd_t + params.watchdog_s)
     watchdog = params.watchdog_s < _INF  # without one (the predictor's model) no deadline ever comes
@@ -703,7 +706,8 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
         dt = t_end - t0
         v, w, av, aw = vw[0], vw[1], a[0], a[1]
         steps.append((idx, th, v, av, w, aw, dt))
-        dth = (w + 0.5 * aw * dt) * dt
+        adt = a * dt  # (0.5 * aw * dt is 0.5 * (aw * dt) to the bit: halving is exact)
+        dth = (w + 0.5 * adt[1]) * dt
         th_new = th + dth
         if noisy:
             # the same body-frame motion, expressed in the odometry's frame, then perturbed
@@ -715,7 +719,7 @@ def _advance_rows(params: FirmwareParams, s: FirmwareArrays, target_t: np.ndarra
             odometry.append((idx, turn, np.cos(rot), np.sin(rot), scale))
         th = th_new
         oth = oth + dth
-        vw = np.where(t_end >= ramp_end, end, vw + a * dt)
+        vw = np.where(t_end >= ramp_end, end, vw + adt)
         t0 = t_end
     x, y, ox, oy = s.x, s.y, s.ox, s.oy
     if steps:

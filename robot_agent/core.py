@@ -280,20 +280,25 @@ class AgentCore:
         if t > self._now:
             self._process(t)
         counts, index = self._counts, self.index
-        rows, cmds = [], []
         received = [index[robot_id] for robot_id, _, _ in arrived]
         np.add.at(counts["received"], received, 1)
-        decode = wire.decode_command
-        for k, (_, payload, command) in zip(received, arrived):
-            if command is None:
-                try:
-                    command = decode(payload)
-                except WireError as exc:
-                    counts["rejected"][k] += 1
-                    self._note(k, "rejected", max(t, float(self.start_times[k])), -1, reason=str(exc)[:_REASON_MAX])
-                    continue
-            rows.append(k)
-            cmds.append(command)
+        cmds = [command for _, _, command in arrived]
+        if None in cmds:  # payloads to decode (an in-process transport hands them decoded)
+            rows, cmds = [], []
+            decode = wire.decode_command
+            for k, (_, payload, command) in zip(received, arrived):
+                if command is None:
+                    try:
+                        command = decode(payload)
+                    except WireError as exc:
+                        counts["rejected"][k] += 1
+                        self._note(k, "rejected", max(t, float(self.start_times[k])), -1,
+                                   reason=str(exc)[:_REASON_MAX])
+                        continue
+                rows.append(k)
+                cmds.append(command)
+        else:
+            rows = received
         if not rows:
             return
         idx = np.array(rows)

@@ -9,6 +9,7 @@ ControllerCore with explicit times, so they cannot differ.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from itertools import repeat
 
 import numpy as np
 
@@ -311,9 +312,8 @@ class ControllerCore:
         if self.history is not None:  # kept for the latency compensation (a ring: old ones drop out)
             self.history.record(self._seq, t, v, w)
         payloads = wire.encode_commands(self._seq, t, v, w, self.ctl)  # one array, not n msgpack calls
-        command, ctl = wire.Command, self.ctl
-        return [(rid, payload, command(seq, t, vk, wk, ctl)) for rid, payload, seq, vk, wk in
-                zip(self.robot_ids, payloads, self._seq.tolist(), v.tolist(), w.tolist())]
+        commands = map(wire.Command, self._seq.tolist(), repeat(t), v.tolist(), w.tolist(), repeat(self.ctl))
+        return list(zip(self.robot_ids, payloads, commands))
 
     def rejoin(self, robot_id: int) -> None:
         """A restarted agent numbers its reports from 0 again: take its next report whatever its seq."""

@@ -44,6 +44,12 @@ __all__ = ["Graph", "LawOutput", "EdgeWeights", "FixedTimePPC", "DistanceBaselin
 _INTERIOR = 1e-6
 
 
+#: Formations with at most this many edges keep a dense incidence matrix (numpy only: scipy's
+#: import is 0.6 s of a process's start-up, and a small product is faster dense); larger ones
+#: a sparse one (as fleet.control.rigidity.DENSE_EIG_MAX_EDGES)
+DENSE_INCIDENCE_MAX_EDGES = 64
+
+
 @dataclass(frozen=True)
 class Graph:
     """The formation graph.
@@ -62,12 +68,14 @@ class Graph:
     def __post_init__(self) -> None:
         # Oriented incidence matrix D (l, n): +1 at i, -1 at j of each edge, so that
         # p_ij = D p and the per-robot sums of eq. (26) are D^T x. One matrix product
-        # replaces bincounts for the sums; dense while small, sparse beyond.
+        # replaces bincounts for the sums; dense while small, sparse (CSR) beyond: the two
+        # give the same numbers (each sum runs over a robot's edges in edge order, the dense
+        # product's zeros adding nothing), and at grid100 the sparse one takes 5 us to 13.
         n_edges = self.edges.shape[0]
         rows = np.repeat(np.arange(n_edges), 2)
         cols = self.edges.reshape(-1)
         vals = np.tile([1.0, -1.0], n_edges)
-        if n_edges * self.n <= 200_000:
+        if n_edges <= DENSE_INCIDENCE_MAX_EDGES:
             d = np.zeros((n_edges, self.n))
             d[rows, cols] = vals
             dt = np.ascontiguousarray(d.T)

@@ -277,7 +277,7 @@ def check_formation(
 
 #: Formations with at most this many edges get their eigenvalues from one batched dense solve
 #: (about 140 us per configuration at 64 edges); larger ones from a sparse shift-invert Lanczos
-#: per configuration (about 1 ms at 197 edges, 12 ms at 1997), which never calls a threaded
+#: per configuration (about 0.4 ms at 197 edges, 3.5 ms at 1997), which never calls a threaded
 #: dense LAPACK routine (a 197 x 197 dense eigensolve takes 40 ms when OpenBLAS threads
 #: compete for a loaded 2-core machine, against 1.7 ms on one thread).
 DENSE_EIG_MAX_EDGES = 64

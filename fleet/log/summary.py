@@ -42,8 +42,8 @@ SETTLE_TOL_M = 0.05
 HEADING_TOL_RAD = 0.02
 #: lambda_min(R R^T) is evaluated at every sample of a formation of up to
 #: :data:`fleet.control.rigidity.DENSE_EIG_MAX_EDGES` edges; a larger one at the first sample of
-#: every interval of this length of run time [s] (a sparse eigensolve costs about a millisecond
-#: at 197 edges, and the formation's shape changes slowly).
+#: every interval of this length of run time [s] (a sparse eigensolve costs about 0.4 ms at 197
+#: edges, and the formation's shape changes slowly).
 RIGIDITY_STEP_S = 0.5
 #: The summary's violation flags (CONTRACTS.md section 4), in order.
 VIOLATION_KEYS = ("ppc", "collision", "connectivity", "angle")

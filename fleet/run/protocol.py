@@ -86,8 +86,8 @@ DEFAULT_STOP_TIMEOUT_S = 3.0
 BREACH_POLICIES = ("stop", "hold", "continue")
 #: The diagnostics' ``rigidity_eig`` is computed at every tick of a formation of up to this many
 #: edges (a dense eigensolve, at most about 0.15 ms); a larger formation's at every
-#: ceil(edges / this)-th tick, null between (a sparse eigensolve costs about 1 ms at 197 edges,
-#: 12 ms at 1997: about 0.3 ms per tick either way).
+#: ceil(edges / this)-th tick, null between (a sparse eigensolve costs about 0.4 ms at 197 edges,
+#: 3.5 ms at 1997: about 0.1 ms per tick either way).
 RIGIDITY_TICK_EDGES = 64
 
 

@@ -52,6 +52,7 @@ from fleet.net.transport import (
     add_zenoh_args,
     declare_queue_subscriber,
     declare_realtime_publisher,
+    declare_record_publisher,
     has_endpoints,
     zenoh_config_from_args,
     zenoh_error_text,
@@ -167,7 +168,7 @@ class AgentLoop:
         s, f = self.session, self.fleet_id
         for rid in self.core.robot_ids:
             self._publishers[rid, wire.STATE] = declare_realtime_publisher(s, wire.state_key(f, rid))
-            self._publishers[rid, wire.LINK] = s.declare_publisher(wire.link_key(f, rid))
+            self._publishers[rid, wire.LINK] = declare_record_publisher(s, wire.link_key(f, rid))
             self._publishers[rid, wire.TRUTH] = s.declare_publisher(wire.truth_key(f, rid))
             self._entities.append(declare_queue_subscriber(s, wire.cmd_key(f, rid), self.queue.callback(TAG_CMD)))
         self._entities.extend(self._publishers.values())

@@ -22,6 +22,7 @@ from fleet.net.transport import (
     ChannelQueue,
     add_zenoh_args,
     declare_realtime_publisher,
+    declare_record_publisher,
     has_endpoints,
     zenoh_config,
     zenoh_config_from_args,
@@ -178,6 +179,50 @@ def test_sample_queue_backlog_is_the_oldest_waiting_samples_age():
 
 def test_wall_clock_is_unix_time():
     assert WallClock().now() == pytest.approx(time.time(), abs=0.1)
+
+
+class _TwoRobots:
+    """The part of a core an AgentLoop declares its entities from."""
+
+    robot_ids = (1, 2)
+
+
+@pytest.mark.process
+def test_an_agents_link_batches_block_on_congestion_and_its_states_drop():
+    """A link batch lost on a full transmit queue loses its events for good (1,000 robots on
+    perfect links: a few percent of the batches, a delivery ratio of 0.96-0.99): an agent's link
+    publishers block; its state publishers drop (a late state is worse than a lost one). A burst
+    through the record QoS arrives whole, in order."""
+    from fleet.net import wire
+
+    port = free_port()
+    with zenoh.open(loopback_zenoh_config(listen_port=port)) as a, \
+            zenoh.open(loopback_zenoh_config(connect_ports=[port])) as b:
+        with agent_cli.AgentLoop(b, "f", _TwoRobots()) as loop:
+            for rid in (1, 2):
+                assert loop._publishers[rid, wire.LINK].congestion_control == zenoh.CongestionControl.BLOCK
+                assert loop._publishers[rid, wire.STATE].congestion_control == zenoh.CongestionControl.DROP
+        q = SampleQueue(maxsize=1 << 16)
+        subs = [a.declare_subscriber("t/link", q.callback("link"))]
+        pub = declare_record_publisher(b, "t/link")
+        deadline = time.monotonic() + 5.0
+        while q.get(0.05) is None:  # wait for the route
+            pub.put(b"warmup")
+            assert time.monotonic() < deadline
+        time.sleep(0.2)
+        q.drain()
+        n, body = 20_000, bytes(600)
+        for k in range(n):  # 12 MB at once, much more than a transmit queue holds
+            pub.put(k.to_bytes(4, "big") + body)
+        got = []
+        deadline = time.monotonic() + 20.0
+        while len(got) < n and time.monotonic() < deadline:
+            item = q.get(0.5)
+            if item is not None:
+                got.append(int.from_bytes(item.payload[:4], "big"))
+        assert got == list(range(n))
+        for sub in subs:
+            sub.undeclare()
 
 
 @pytest.mark.process

@@ -212,6 +212,18 @@ REALTIME_QOS: dict[str, Any] = {
 }
 
 
+#: QoS of the records an agent publishes for the log and the summary (link-event batches): a
+#: lost batch loses its events for good, and the delivery it reports with them (a 1,000-robot
+#: run on perfect links lost a few percent of them, so its delivery ratio read 0.96-0.99). They
+#: block under congestion, briefly: at 250 robots an agent's report instant puts 250 states,
+#: 250 truths and up to 250 batches at once, and the data priority's transmit queue filled.
+RECORD_QOS: dict[str, Any] = {
+    "priority": zenoh.Priority.DATA,
+    "express": False,
+    "congestion_control": zenoh.CongestionControl.BLOCK,
+}
+
+
 class ChannelQueue:
     """The :class:`fleet.net.samples.SampleQueue` interface over Zenoh FIFO channels, drained
     by the loop's own thread: no Python runs on Zenoh's threads for a sample.
@@ -357,3 +369,8 @@ def declare_queue_subscriber(session: zenoh.Session, key: str, callback: Any) ->
 def declare_realtime_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """A publisher with :data:`REALTIME_QOS` (real-time priority, batched, drop on congestion)."""
     return session.declare_publisher(key, **REALTIME_QOS)
+
+
+def declare_record_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher with :data:`RECORD_QOS` (data priority, batched, block on congestion)."""
+    return session.declare_publisher(key, **RECORD_QOS)

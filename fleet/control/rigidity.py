@@ -392,7 +392,9 @@ class RigidityGram:
 
     def _sparse_min(self, p: np.ndarray) -> float:
         if self.banded:
-            return self._banded_min(p)
+            value = self._banded_min(p)
+            if value is not None:
+                return value
         import scipy.sparse as sparse
         import scipy.sparse.linalg as sparse_linalg
 
@@ -410,8 +412,10 @@ class RigidityGram:
         except (RuntimeError, sparse_linalg.ArpackError):  # singular (exactly flat) or no convergence
             return float(np.linalg.eigvalsh(gram.toarray())[0])
 
-    def _banded_min(self, p: np.ndarray) -> float:
-        """:meth:`_sparse_min` through the band Cholesky factor of R R^T in the RCM numbering."""
+    def _banded_min(self, p: np.ndarray) -> float | None:
+        """:meth:`_sparse_min` through the band Cholesky factor of R R^T in the RCM numbering;
+        None when the matrix is not positive definite (flat, or rounding at the edge of it) or
+        ARPACK does not converge (the sparse LU path, and its dense fallback, take over)."""
         import scipy.sparse.linalg as sparse_linalg
         from scipy.linalg import lapack
 
@@ -420,21 +424,19 @@ class RigidityGram:
         band = np.zeros((b + 1, size))
         band.flat[self._band_at] = vals
         factor, info = lapack.dpbtrf(band)
-        if info == 0:  # positive definite: shift-invert at 0 through the factor's solves
-            def solve(x: np.ndarray) -> np.ndarray:
-                return lapack.dpbtrs(factor, x)[0]
+        if info != 0:
+            return None
 
-            inverse = sparse_linalg.LinearOperator((size, size), matvec=solve, dtype=float)
-            try:  # (in shift-invert mode ARPACK reads only the shape and type of its matrix argument)
-                w = sparse_linalg.eigsh(inverse, k=1, sigma=0.0, which="LM", v0=self._v0, ncv=ARPACK_NCV,
-                                        OPinv=inverse, return_eigenvectors=False)
-                return float(w[0])
-            except sparse_linalg.ArpackError:
-                pass
-        # not positive definite (flat, or rounding at the edge of it) or no convergence: dense
-        gram = np.zeros((size, size))
-        np.add.at(gram, (self._rows, self._cols), self._signs * np.einsum("kc,kc->k", p[self._rows], p[self._cols]))
-        return float(np.linalg.eigvalsh(gram)[0])
+        def solve(x: np.ndarray) -> np.ndarray:
+            return lapack.dpbtrs(factor, x)[0]
+
+        inverse = sparse_linalg.LinearOperator((size, size), matvec=solve, dtype=float)
+        try:  # (in shift-invert mode ARPACK reads only the shape and type of its matrix argument)
+            w = sparse_linalg.eigsh(inverse, k=1, sigma=0.0, which="LM", v0=self._v0, ncv=ARPACK_NCV,
+                                    OPinv=inverse, return_eigenvectors=False)
+        except sparse_linalg.ArpackError:
+            return None
+        return float(w[0])
 
 
 @dataclass(frozen=True)

@@ -217,6 +217,10 @@ REALTIME_QOS: dict[str, Any] = {
 #: run on perfect links lost a few percent of them, so its delivery ratio read 0.96-0.99). They
 #: block under congestion, briefly: at 250 robots an agent's report instant puts 250 states,
 #: 250 truths and up to 250 batches at once, and the data priority's transmit queue filled.
+#: States and commands go through the real-time priority's own queue, so a blocked batch never
+#: holds one back; and a queue that stays full closes the link after Zenoh's
+#: ``congestion_control.block.wait_before_close`` (5 s by default), which both ends see as the
+#: peer gone (the controller's lost-agent rule, the agent's controller-gone release).
 RECORD_QOS: dict[str, Any] = {
     "priority": zenoh.Priority.DATA,
     "express": False,
